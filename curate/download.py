@@ -1,0 +1,242 @@
+"""Download stage: fetch one manifest row with the yt-dlp Python API and return its record (never raise).
+
+The record (``videos/<video_id>.json``) is the stage's commit marker: status, error text, attempts,
+file name, checksum and the probed stream facts. A row whose record says ``ok`` and whose file still
+matches its checksum is never fetched again; a permanent failure is not retried (unless asked); a
+transient one is. Downloads go to ``videos/.tmp-<video_id>/`` (yt-dlp resumes its ``.part`` there) and
+are moved into place only when complete and probed.
+"""
+
+from __future__ import annotations
+
+import random
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from curate.manifest import ManifestRow
+from curate.status import LONG_BACKOFF, OK, classify, is_permanent
+from curate.util import atomic_write_json, file_stamp, read_json, sha256_file
+from curate.video import VideoError, probe
+
+# itag 136 is YouTube's 1280x720 H.264 video-only stream, the one the paper used; then any 720p H.264
+# video-only stream, then the best H.264/MP4 up to 720p, then anything up to 720p, then anything at all
+# (direct links, other sites). Video-only streams need no merging, hence no ffmpeg binary.
+FORMAT = ("136/bv*[height=720][vcodec^=avc1]/bv*[height<=720][vcodec^=avc1]/bv*[height<=720][ext=mp4]"
+          "/bv*[height<=720]/b[height<=720]/bv*/b")
+
+
+@dataclass(frozen=True)
+class DownloadOptions:
+    """yt-dlp pass-through and our retry policy (see ``kbr curate download --help``)."""
+
+    format: str = FORMAT
+    retries: int = 2  # extra attempts of ours, with backoff, for transient failures
+    backoff_s: float = 10.0
+    long_backoff_s: float = 600.0  # rate limits and bot checks: minutes, not seconds
+    retry_failed: bool = False  # also retry permanent failures recorded by an earlier run
+    sleep_interval: float | None = None
+    max_sleep_interval: float | None = None
+    limit_rate: str | None = None  # bytes/s, e.g. "4M"
+    socket_timeout: float = 30.0
+    cookies: str | None = None
+    cookies_from_browser: str | None = None
+    proxy: str | None = None
+    extractor_args: tuple[str, ...] = field(default_factory=tuple)  # "youtube:player_client=web,android"
+
+
+@dataclass(frozen=True)
+class DownloadTask:
+    row: ManifestRow
+    videos_dir: Path
+    options: DownloadOptions
+
+
+def parse_extractor_args(items: tuple[str, ...]) -> dict[str, dict[str, list[str]]]:
+    """yt-dlp's ``--extractor-args`` syntax, ``KEY:ARG=V1,V2;ARG2=V``, into its Python-API dict."""
+    out: dict[str, dict[str, list[str]]] = {}
+    for item in items:
+        key, sep, rest = item.partition(":")
+        if not sep or not key:
+            raise ValueError(f"extractor args {item!r}: expected KEY:ARG=VALUE[,VALUE][;ARG=VALUE]")
+        for pair in filter(None, rest.split(";")):
+            arg, eq, values = pair.partition("=")
+            if not eq:
+                raise ValueError(f"extractor args {item!r}: {pair!r} has no '='")
+            out.setdefault(key.strip().lower(), {})[arg.strip().replace("-", "_")] = values.split(",")
+    return out
+
+
+def _rate(limit: str | None) -> float | None:
+    if not limit:
+        return None
+    units = {"k": 1 << 10, "m": 1 << 20, "g": 1 << 30}
+    s = limit.strip().lower().rstrip("b")
+    return float(s[:-1]) * units[s[-1]] if s[-1] in units else float(s)
+
+
+def ydl_params(opts: DownloadOptions, outdir: Path, video_id: str, logger) -> dict:
+    """The yt-dlp parameter dict for one download into `outdir`."""
+    params = {
+        "format": opts.format,
+        "outtmpl": {"default": str(outdir / f"{video_id}.%(ext)s")},
+        "writeinfojson": True,
+        "noplaylist": True,
+        "quiet": True,
+        "no_warnings": False,
+        "noprogress": True,
+        "logger": logger,
+        "retries": 3,
+        "fragment_retries": 3,
+        "socket_timeout": opts.socket_timeout,
+        "continuedl": True,
+        "cachedir": False,
+    }
+    extra = {"sleep_interval": opts.sleep_interval, "max_sleep_interval": opts.max_sleep_interval,
+             "ratelimit": _rate(opts.limit_rate), "cookiefile": opts.cookies, "proxy": opts.proxy}
+    params.update({k: v for k, v in extra.items() if v is not None})
+    if opts.cookies_from_browser:
+        params["cookiesfrombrowser"] = tuple(opts.cookies_from_browser.split(":"))
+    if opts.extractor_args:
+        params["extractor_args"] = parse_extractor_args(opts.extractor_args)
+    return params
+
+
+class _Log:
+    """Collects yt-dlp's messages instead of printing them (progress bars own the terminal)."""
+
+    def __init__(self) -> None:
+        self.errors: list[str] = []
+
+    def debug(self, msg: str) -> None:
+        pass
+
+    info = warning = debug
+
+    def error(self, msg: str) -> None:
+        self.errors.append(msg)
+
+
+def _yt_dlp_version() -> str:
+    from yt_dlp.version import __version__
+
+    return f"yt-dlp {__version__}"
+
+
+def _attempt(row: ManifestRow, opts: DownloadOptions, work: Path) -> tuple[str, str | None, dict]:
+    """One yt-dlp run. Returns (status, error, facts) where facts hold the file and format on success."""
+    import yt_dlp
+
+    log = _Log()
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        with yt_dlp.YoutubeDL(ydl_params(opts, work, row.video_id, log)) as ydl:
+            info = ydl.extract_info(row.url, download=True)
+    except yt_dlp.utils.DownloadError as e:
+        msg = str(e).removeprefix("ERROR: ").strip()
+        return classify(msg), msg.splitlines()[0][:500], {}
+    except Exception as e:  # a yt-dlp bug or an unexpected network failure: still one row's problem
+        return classify(f"{type(e).__name__}: {e}"), f"{type(e).__name__}: {e}"[:500], {}
+    downloads = info.get("requested_downloads") or [info]
+    file = Path(downloads[0].get("filepath") or downloads[0].get("_filename") or "")
+    if not file.is_file():
+        return "download_error", "yt-dlp reported success but wrote no file", {}
+    return OK, None, {"file": file, "format_id": info.get("format_id"), "info_json": work / f"{row.video_id}.info.json"}
+
+
+def _backoff(attempt: int, status: str, opts: DownloadOptions) -> float:
+    base = opts.long_backoff_s if status in LONG_BACKOFF else opts.backoff_s
+    return base * (2 ** attempt) * (1 + 0.1 * random.random()) if base > 0 else 0.0
+
+
+def _probe_record(file: Path) -> dict:
+    p = probe(file)
+    return {"duration_s": p.duration_s, "fps": p.fps, "width": p.width, "height": p.height, "vcodec": p.vcodec}
+
+
+def _verified(file: Path, rec: dict) -> bool:
+    """True when `file` is the one `rec` describes; the checksum is recomputed only if size/mtime moved."""
+    if not file.is_file():
+        return False
+    if rec.get("stamp") == file_stamp(file):
+        return True
+    return sha256_file(file) == rec.get("sha256")
+
+
+def _finish(rec: dict, file: Path) -> dict:
+    """Checksum and probe a complete file into `rec`; a file that does not probe becomes ``corrupt``."""
+    try:
+        rec.update(_probe_record(file), status=OK, error=None)
+    except VideoError as e:
+        rec.update(status="corrupt", error=str(e))
+        return rec
+    rec.update(sha256=sha256_file(file), bytes=file.stat().st_size, stamp=file_stamp(file))
+    return rec
+
+
+def _local(task: DownloadTask, prev: dict) -> dict:
+    file = task.row.path
+    if prev.get("status") == OK and _verified(file, prev):
+        return prev
+    rec = {"video_id": task.row.video_id, "file": str(file), "downloader_version": "local", "format_id": None,
+           "attempts": prev.get("attempts", 0) + 1}
+    if not file.is_file():
+        return {**rec, "status": "missing_file", "error": f"path not found: {file}"}
+    return _finish(rec, file)
+
+
+def fetch_video(task: DownloadTask) -> dict:
+    """Make sure one manifest row's video is on disk and verified; write and return its record."""
+    row, opts = task.row, task.options
+    rec_path = task.videos_dir / f"{row.video_id}.json"
+    prev = read_json(rec_path) or {}
+    if row.path is not None:
+        rec = _local(task, prev)
+    elif prev.get("status") == OK and prev.get("file") and _verified(task.videos_dir / prev["file"], prev):
+        rec = prev
+    elif prev.get("status") and is_permanent(prev["status"]) and not opts.retry_failed:
+        rec = prev
+    else:
+        rec = _download(task, prev)
+    if rec != prev:
+        atomic_write_json(rec_path, rec)
+    return rec
+
+
+def _download(task: DownloadTask, prev: dict) -> dict:
+    row, opts = task.row, task.options
+    work = task.videos_dir / f".tmp-{row.video_id}"
+    rec = {"video_id": row.video_id, "url": row.url, "downloader_version": _yt_dlp_version(),
+           "attempts": prev.get("attempts", 0)}
+    for n in range(opts.retries + 1):
+        rec["attempts"] += 1
+        status, error, facts = _attempt(row, opts, work)
+        if status == OK:
+            break
+        rec.update(status=status, error=error)
+        if is_permanent(status) or n == opts.retries:
+            shutil.rmtree(work, ignore_errors=True) if is_permanent(status) else None
+            return rec
+        time.sleep(_backoff(n, status, opts))
+    file = task.videos_dir / f"{row.video_id}{facts['file'].suffix}"
+    facts["file"].replace(file)
+    if facts["info_json"].is_file():
+        facts["info_json"].replace(task.videos_dir / f"{row.video_id}.info.json")
+    shutil.rmtree(work, ignore_errors=True)
+    rec.update(file=file.name, format_id=facts["format_id"])
+    rec = _finish(rec, file)
+    if rec["status"] != OK:
+        file.unlink(missing_ok=True)  # a corrupt download is fetched again by the next run
+    return rec
+
+
+def invalidate(videos_dir: Path, video_id: str, status: str, error: str) -> None:
+    """Mark a downloaded file bad after a later stage found it broken, so the next run fetches it again."""
+    rec_path = videos_dir / f"{video_id}.json"
+    rec = read_json(rec_path)
+    if not rec or not rec.get("url"):
+        return  # local files are the user's: never deleted
+    if rec.get("file"):
+        (videos_dir / rec["file"]).unlink(missing_ok=True)
+    atomic_write_json(rec_path, {**rec, "status": status, "error": error})

@@ -1,0 +1,96 @@
+"""Parquet schemas of the curated indexes (the contract `train/` reads) and their atomic writer.
+
+Only pyarrow is imported here, so ``import curate.index`` is cheap for the training side.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+SCHEMA_VERSION = "1"
+
+# Per-video part written by the frame stage; the index stage adds the manifest and split columns.
+FRAME_PART = pa.schema([
+    ("video_id", pa.string()),
+    ("segment", pa.int32()),
+    ("frame", pa.int64()),
+    ("time_s", pa.float64()),
+    ("path", pa.string()),
+    ("width", pa.int32()),
+    ("height", pa.int32()),
+])
+
+FRAMES = pa.schema([
+    ("dataset", pa.string()),
+    ("video_id", pa.string()),
+    ("category", pa.string()),
+    ("subcategory", pa.string()),
+    ("segment", pa.int32()),
+    ("frame", pa.int64()),
+    ("time_s", pa.float64()),
+    ("path", pa.string()),
+    ("width", pa.int32()),
+    ("height", pa.int32()),
+    ("split", pa.string()),
+    ("fx", pa.float64()),
+    ("fy", pa.float64()),
+    ("cx", pa.float64()),
+    ("cy", pa.float64()),
+])
+
+VIDEOS = pa.schema([
+    ("video_id", pa.string()),
+    ("seq", pa.string()),
+    ("url", pa.string()),
+    ("path", pa.string()),
+    ("category", pa.string()),
+    ("subcategory", pa.string()),
+    ("status", pa.string()),
+    ("error", pa.string()),
+    ("attempts", pa.int32()),
+    ("duration_s", pa.float64()),
+    ("fps", pa.float64()),
+    ("width", pa.int32()),
+    ("height", pa.int32()),
+    ("vcodec", pa.string()),
+    ("format_id", pa.string()),
+    ("bytes", pa.int64()),
+    ("sha256", pa.string()),
+    ("downloader_version", pa.string()),
+    ("trim_start_s", pa.float64()),
+    ("trim_end_s", pa.float64()),
+    ("n_frames", pa.int64()),
+    ("fx", pa.float64()),
+    ("fy", pa.float64()),
+    ("cx", pa.float64()),
+    ("cy", pa.float64()),
+    ("k_source", pa.string()),
+])
+
+SPLITS = ("train", "val", "gap")
+
+
+def index_dir(root: Path, dataset: str) -> Path:
+    return Path(root) / dataset / "index"
+
+
+def write_table(table: pa.Table, path: Path) -> None:
+    """Write `table` to `path` by temporary name and rename: readers never see a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    pq.write_table(table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                                  b"kbr_schema_version": SCHEMA_VERSION.encode()}), tmp)
+    os.replace(tmp, path)
+
+
+def read_frames(root: Path, dataset: str) -> pa.Table:
+    """The frames index of one curated dataset."""
+    return pq.read_table(index_dir(root, dataset) / "frames.parquet")
+
+
+def read_videos(root: Path, dataset: str) -> pa.Table:
+    return pq.read_table(index_dir(root, dataset) / "videos.parquet")

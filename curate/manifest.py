@@ -1,0 +1,144 @@
+"""Manifests: one CSV row per video, keyed by its id, validated in full before any work starts.
+
+Columns: ``video_id``, ``url`` or ``path`` (one of them per row), ``category``, ``subcategory``, and
+optional ``seq`` (the original 5-digit sequence number), ``trim_start_s``, ``trim_end_s``. A ``path`` is
+a local video file, relative to the manifest's folder unless absolute.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import parse_qs, urlparse
+
+REQUIRED = ("video_id", "category")
+OPTIONAL = ("url", "path", "subcategory", "seq", "trim_start_s", "trim_end_s")
+SAFE_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+YOUTUBE_ID = re.compile(r"^[A-Za-z0-9_-]{11}$")
+YOUTUBE_HOSTS = {"youtube.com", "www.youtube.com", "m.youtube.com", "music.youtube.com", "youtu.be"}
+
+
+class ManifestError(ValueError):
+    """Raised with one line per refused row: ``<file>:<line>: <reason>``."""
+
+    def __init__(self, problems: list[str]):
+        super().__init__("\n".join(problems))
+        self.problems = problems
+
+
+@dataclass(frozen=True)
+class ManifestRow:
+    """One validated video. `line` is the CSV line number (header = 1), for error messages."""
+
+    video_id: str
+    category: str
+    subcategory: str = ""
+    url: str | None = None
+    path: Path | None = None
+    seq: str | None = None
+    trim_start_s: float | None = None
+    trim_end_s: float | None = None
+    line: int = 0
+
+    @property
+    def source(self) -> str:
+        return self.url if self.url else str(self.path)
+
+
+def youtube_id(url: str) -> str | None:
+    """The video id in a YouTube URL (``watch?v=``, ``youtu.be/``, ``/shorts/``, ``/embed/``), else None."""
+    parts = urlparse(url)
+    host = (parts.hostname or "").lower()
+    if host not in YOUTUBE_HOSTS:
+        return None
+    if host == "youtu.be":
+        return parts.path.strip("/").split("/")[0] or None
+    if parts.path == "/watch":
+        return (parse_qs(parts.query).get("v") or [None])[0]
+    m = re.match(r"^/(shorts|embed|live|v)/([^/?#]+)", parts.path)
+    return m.group(2) if m else None
+
+
+def _number(value: str, field: str) -> tuple[float | None, str | None]:
+    if value.strip() == "":
+        return None, None
+    try:
+        x = float(value)
+    except ValueError:
+        return None, f"{field} {value!r} is not a number"
+    if not x >= 0:  # also refuses NaN
+        return None, f"{field} {value!r} must be >= 0"
+    return x, None
+
+
+def parse_row(raw: dict[str, str], line: int, base: Path) -> tuple[ManifestRow | None, list[str]]:
+    """Validate one CSV record. Returns the row (None when refused) and the reasons it was refused."""
+    get = {k: (raw.get(k) or "").strip() for k in REQUIRED + OPTIONAL}
+    errors: list[str] = []
+    vid = get["video_id"]
+    if not SAFE_ID.match(vid):
+        errors.append(f"video_id {vid!r} is not a safe file name (1-64 of A-Z a-z 0-9 _ -)")
+    if not get["category"]:
+        errors.append("category is empty")
+    url, path = get["url"] or None, get["path"] or None
+    if bool(url) == bool(path):
+        errors.append("give exactly one of url or path")
+    if url:
+        scheme = urlparse(url).scheme.lower()
+        if scheme not in ("http", "https"):
+            errors.append(f"url scheme {scheme or '(none)'!r} is not http or https")
+        else:
+            yid = youtube_id(url)
+            host = (urlparse(url).hostname or "").lower()
+            if host in YOUTUBE_HOSTS and (yid is None or not YOUTUBE_ID.match(yid)):
+                errors.append(f"url {url!r} holds no valid YouTube video id")
+            elif yid is not None and yid != vid:
+                errors.append(f"video_id {vid!r} disagrees with the url's id {yid!r}")
+    trims = {}
+    for field in ("trim_start_s", "trim_end_s"):
+        trims[field], err = _number(get[field], field)
+        if err:
+            errors.append(err)
+    if errors:
+        return None, errors
+    file = None
+    if path:
+        file = Path(path) if Path(path).is_absolute() else base / path
+    row = ManifestRow(vid, get["category"], get["subcategory"], url, file, get["seq"] or None,
+                      trims["trim_start_s"], trims["trim_end_s"], line)
+    return row, []
+
+
+def read_manifest(path: str | Path) -> list[ManifestRow]:
+    """Read and validate a manifest; raise ManifestError listing every refused row."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as e:
+        raise ManifestError([f"{path}: cannot read manifest ({e.strerror or e})"]) from None
+    reader = csv.DictReader(text.splitlines())
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    missing = [c for c in REQUIRED if c not in header]
+    if "url" not in header and "path" not in header:
+        missing.append("url or path")
+    if missing:
+        raise ManifestError([f"{path}:1: missing column(s): {', '.join(missing)}"])
+    reader.fieldnames = header
+    rows, problems, seen = [], [], {}
+    for number, raw in enumerate(reader, start=2):
+        if not any((v or "").strip() for v in raw.values() if isinstance(v, str)):
+            continue  # blank line
+        row, errors = parse_row(raw, number, path.parent)
+        if row is not None and row.video_id in seen:
+            errors = [f"duplicate video_id {row.video_id!r} (first on line {seen[row.video_id]})"]
+        problems += [f"{path}:{number}: {e}" for e in errors]
+        if not errors:
+            seen[row.video_id] = number
+            rows.append(row)
+    if problems:
+        raise ManifestError(problems)
+    if not rows:
+        raise ManifestError([f"{path}: manifest has no rows"])
+    return rows

@@ -1,0 +1,43 @@
+"""Outcome classes of a video and the rule that maps downloader messages onto them.
+
+A *permanent* failure is not retried by the next run (unless ``--retry-failed``); a *transient* one is.
+"""
+
+from __future__ import annotations
+
+import re
+
+OK = "ok"
+PERMANENT = frozenset({"unavailable", "private", "removed", "not_found", "format_missing", "age_restricted",
+                       "geo_blocked", "too_short", "live"})
+TRANSIENT = frozenset({"rate_limited", "bot_check", "http_error", "timeout", "corrupt", "download_error",
+                       "missing_file", "io_error"})
+LONG_BACKOFF = frozenset({"rate_limited", "bot_check"})
+
+# First match wins: the specific YouTube phrasings before the generic HTTP ones.
+_RULES: list[tuple[str, str]] = [
+    (r"not a bot|confirm you.re not a bot|captcha", "bot_check"),
+    (r"HTTP Error 429|Too Many Requests|rate.?limit|try again later", "rate_limited"),
+    (r"private video|video is private", "private"),
+    (r"confirm your age|age.restricted|inappropriate for some users", "age_restricted"),
+    (r"not (made )?available in your country|geo.?restrict", "geo_blocked"),
+    (r"has been removed|account .* terminated|no longer available|removed by the uploader", "removed"),
+    (r"live event will begin|is a live stream|premieres in", "live"),
+    (r"video unavailable|is not available|content isn.t available", "unavailable"),
+    (r"requested format is not available|no video formats found", "format_missing"),
+    (r"HTTP Error (404|410)", "not_found"),
+    (r"HTTP Error \d{3}", "http_error"),
+    (r"timed? ?out|TimeoutError|Read timed out", "timeout"),
+]
+
+
+def classify(message: str) -> str:
+    """Failure class for a downloader error text; ``download_error`` when nothing more specific fits."""
+    for pattern, status in _RULES:
+        if re.search(pattern, message, flags=re.IGNORECASE):
+            return status
+    return "download_error"
+
+
+def is_permanent(status: str) -> bool:
+    return status in PERMANENT
