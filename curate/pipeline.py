@@ -25,7 +25,7 @@ from curate.index import FRAMES, VIDEOS, index_dir, write_table
 from curate.manifest import ManifestRow
 from curate.sampling import assign_splits
 from curate.status import OK
-from curate.util import atomic_write_json, read_json
+from curate.util import atomic_write_json, read_json, sweep_tmp
 
 console = Console(stderr=True)
 
@@ -184,6 +184,8 @@ def config_dict(cfg: CurateConfig) -> dict:
 def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str]) -> tuple[pa.Table, pa.Table]:
     """Run the named stages in pipeline order, then always rebuild the index (it is cheap)."""
     stages = set(stages)
+    for folder in (cfg.videos_dir, index_dir(cfg.root, cfg.dataset), cfg.data_dir / "report"):
+        sweep_tmp(folder)  # leftovers of a killed run; frame folders are swept per video
     if "download" in stages:
         download_stage(rows, cfg)
     if "frames" in stages:
