@@ -21,10 +21,11 @@ from curate.util import atomic_write_json, file_stamp, read_json, sha256_file
 from curate.video import VideoError, probe
 
 # itag 136 is YouTube's 1280x720 H.264 video-only stream, the one the paper used; then any 720p H.264
-# video-only stream, then the best H.264/MP4 up to 720p, then anything up to 720p, then anything at all
+# video-only stream; then the largest video-only stream up to 720p that is not AV1 (resolution matters
+# more than codec, AV1 is slow to decode), then any up to 720p; then a combined stream; then anything
 # (direct links, other sites). Video-only streams need no merging, hence no ffmpeg binary.
-FORMAT = ("136/bv*[height=720][vcodec^=avc1]/bv*[height<=720][vcodec^=avc1]/bv*[height<=720][ext=mp4]"
-          "/bv*[height<=720]/b[height<=720]/bv*/b")
+FORMAT = ("136/bv*[height=720][vcodec^=avc1]/bv*[height<=720][vcodec!^=av01]/bv*[height<=720]"
+          "/b[height<=720]/bv*/b")
 
 
 @dataclass(frozen=True)

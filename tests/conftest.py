@@ -14,13 +14,19 @@ from tests.synth import render_video
 
 
 class _Handler(SimpleHTTPRequestHandler):
-    """Serves the fixture folder; records every request path; ``/truncated/<f>`` drops the second half."""
+    """Serves the fixture folder and records every request path.
+
+    ``/truncated/<f>`` serves the first half of a file; ``/status/<code>/<anything>`` answers that HTTP code.
+    """
 
     def log_message(self, *args) -> None:  # keep pytest output clean
         pass
 
     def do_GET(self) -> None:
         self.server.requests.append(self.path)
+        if self.path.startswith("/status/"):
+            self.send_error(int(self.path.split("/")[2]))
+            return
         if self.path.startswith("/truncated/"):
             data = (Path(self.directory) / self.path.removeprefix("/truncated/")).read_bytes()
             data = data[: len(data) // 2]

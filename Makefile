@@ -1,0 +1,39 @@
+# Front door. Everything installs into .venv/ at the repo root; `.venv/bin/kbr` is the CLI.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+JOBS   ?= 2
+ROOT   ?= data
+
+.PHONY: setup demo test dataset bench lint clean-demo
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --upgrade --quiet pip
+	$(BIN)/pip install --quiet -c constraints.txt -e ".[all,dev]"
+	$(BIN)/python -c "import av, yt_dlp, pyarrow, torch, torchvision, timm, kornia; print('kbr: environment ok')"
+	touch $@
+
+# The bundled demo: renders three short clips and curates them end to end (no network needed).
+demo: setup
+	$(BIN)/python -m tests.synth demo demo/videos
+	$(BIN)/kbr curate all demo/videos/demo.csv --root demo/data --jobs $(JOBS) --split-gap 10
+
+test: setup
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+# The real SlowTV: 40 YouTube videos (~1.7M frames at 1280x720, about 200 GB of JPEGs).
+dataset: setup
+	$(BIN)/kbr curate all manifests/slowtv.csv --root $(ROOT) --jobs $(JOBS)
+
+bench: setup
+	$(BIN)/python bench/extract.py
+
+lint: setup
+	$(BIN)/ruff check .
+
+clean-demo:
+	rm -rf demo
