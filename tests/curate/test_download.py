@@ -39,7 +39,8 @@ def _fmt(fid, height, vcodec, acodec="none", ext="mp4"):
 YT_FORMATS = [
     _fmt("18", 360, "avc1.42001E", "mp4a.40.2"), _fmt("134", 360, "avc1.4d401e"), _fmt("135", 480, "avc1.4d401f"),
     _fmt("136", 720, "avc1.4d401f"), _fmt("298", 720, "avc1.4d4020"), _fmt("137", 1080, "avc1.640028"),
-    _fmt("399", 720, "av01.0.05M.08"), _fmt("247", 720, "vp9", ext="webm"), _fmt("248", 1080, "vp9", ext="webm"), _fmt("140", None, "none", "mp4a.40.2"),
+    _fmt("399", 720, "av01.0.05M.08"), _fmt("247", 720, "vp9", ext="webm"), _fmt("248", 1080, "vp9", ext="webm"),
+    _fmt("140", None, "none", "mp4a.40.2"),
 ]
 
 
