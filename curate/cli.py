@@ -1,11 +1,16 @@
-"""``kbr curate``: download -> frames -> index over a manifest.
+"""``kbr curate``: download -> [shots] -> frames -> index over a manifest.
 
 Exit status: 0 when every row is ``ok``, 1 when some rows failed but the run completed, 2 on invalid
-input (a bad manifest or option).
+input (a bad manifest, rejects file or option).
+
+Options come in groups shared by several commands (`_with`), so that every stage command accepts the
+same spelling of the same setting.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 from pathlib import Path
 from typing import Annotated
 
@@ -14,38 +19,85 @@ import typer
 from curate.download import FORMAT, DownloadOptions, parse_extractor_args
 from curate.manifest import ManifestError, read_manifest
 
-app = typer.Typer(help="Rebuild SlowTV-style datasets from URL manifests.", no_args_is_help=True,
+app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests.", no_args_is_help=True,
                   add_completion=False)
 
-Manifest = Annotated[Path, typer.Argument(help="manifest CSV; its file stem names the dataset")]
-Root = Annotated[Path, typer.Option("--root", help="data root")]
-Jobs = Annotated[int, typer.Option("--jobs", "-j", min=1, help="videos processed in parallel (processes)")]
-TrimS = Annotated[float | None, typer.Option("--trim-s", min=0, help="trim at both ends, s (default 300); "
-                                             "rows with their own trim_start_s/trim_end_s keep them")]
-TrimStart = Annotated[float | None, typer.Option("--trim-start-s", min=0, help="trim at the start, s")]
-TrimEnd = Annotated[float | None, typer.Option("--trim-end-s", min=0, help="trim at the end, s")]
-Fps = Annotated[float, typer.Option("--fps", min=0.001, help="sampling grid rate")]
-Keep = Annotated[int, typer.Option("--keep", min=1, help="consecutive grid frames kept ...")]
-Every = Annotated[int, typer.Option("--every", min=1, help="... out of every this many")]
-ImageFormat = Annotated[str, typer.Option("--image-format", help="jpg or png")]
-Quality = Annotated[int, typer.Option("--jpeg-quality", min=1, max=100)]
-ValFrac = Annotated[float, typer.Option("--val-frac", min=0, max=1, help="train/val split point per video")]
-SplitGap = Annotated[int, typer.Option("--split-gap", min=0, help="frames left out on each side of the split")]
-NoSeek = Annotated[bool, typer.Option("--no-seek", help="decode every frame instead of seeking past gaps")]
-Format = Annotated[str, typer.Option("--format", help="yt-dlp format selector")]
-Retries = Annotated[int, typer.Option("--retries", min=0, help="extra attempts for transient failures")]
-Backoff = Annotated[float, typer.Option("--backoff-s", min=0, help="first backoff, doubled per attempt")]
-LongBackoff = Annotated[float, typer.Option("--long-backoff-s", min=0, help="first backoff after a rate "
-                                            "limit or bot check")]
-RetryFailed = Annotated[bool, typer.Option("--retry-failed", help="also retry permanent failures")]
-Sleep = Annotated[float | None, typer.Option("--sleep-interval", min=0, help="yt-dlp: sleep before each download")]
-MaxSleep = Annotated[float | None, typer.Option("--max-sleep-interval", min=0)]
-LimitRate = Annotated[str | None, typer.Option("--limit-rate", help="yt-dlp: max bytes/s, e.g. 4M")]
-Timeout = Annotated[float, typer.Option("--socket-timeout", min=1)]
-Cookies = Annotated[str | None, typer.Option("--cookies", help="yt-dlp: Netscape cookies file")]
-Browser = Annotated[str | None, typer.Option("--cookies-from-browser", help="yt-dlp: BROWSER[:PROFILE]")]
-Proxy = Annotated[str | None, typer.Option("--proxy", help="yt-dlp: proxy URL")]
-ExtArgs = Annotated[list[str] | None, typer.Option("--extractor-args", help="yt-dlp: KEY:ARG=VAL;ARG=VAL")]
+Opt = typer.Option
+BASE = {
+    "root": (Annotated[Path, Opt("--root", help="data root")], Path("data")),
+    "jobs": (Annotated[int, Opt("--jobs", "-j", min=1, help="videos processed in parallel (processes)")], 1),
+    "kind": (Annotated[str | None, Opt("--kind", help="slowtv or cribstv; default: cribstv when the manifest's "
+                                       "file name starts with 'cribstv', else slowtv")], None),
+}
+FRAMES = {
+    "trim_s": (Annotated[float | None, Opt("--trim-s", min=0, help="SlowTV: trim at both ends, s (default 300); "
+                                           "rows with their own trim_start_s/trim_end_s keep them")], None),
+    "trim_start_s": (Annotated[float | None, Opt("--trim-start-s", min=0)], None),
+    "trim_end_s": (Annotated[float | None, Opt("--trim-end-s", min=0)], None),
+    "fps": (Annotated[float, Opt("--fps", min=0.001, help="sampling grid rate")], 10.0),
+    "keep": (Annotated[int, Opt("--keep", min=1, help="SlowTV: consecutive grid frames kept ...")], 100),
+    "every": (Annotated[int, Opt("--every", min=1, help="... out of every this many")], 250),
+    "image_format": (Annotated[str, Opt("--image-format", help="jpg or png")], "jpg"),
+    "jpeg_quality": (Annotated[int, Opt("--jpeg-quality", min=1, max=100)], 95),
+    "val_frac": (Annotated[float, Opt("--val-frac", min=0, max=1, help="SlowTV: split point per video")], 0.9),
+    "split_gap": (Annotated[int, Opt("--split-gap", min=0, help="SlowTV: gap frames each side of the split")], 100),
+    "shot_train_frac": (Annotated[float, Opt("--shot-train-frac", min=0, max=1,
+                                             help="CribsTV: share of each video's kept shots that train")], 0.95),
+    "no_seek": (Annotated[bool, Opt("--no-seek", help="decode every frame instead of seeking past gaps")], False),
+}
+SHOTS = {
+    "detector": (Annotated[str, Opt("--detector", help="CribsTV: adaptive or content")], "adaptive"),
+    "threshold": (Annotated[float | None, Opt("--threshold", help="detector threshold (its default if unset)")],
+                  None),
+    "detect_width": (Annotated[int, Opt("--detect-width", min=32, help="detect on frames ~this wide")], 320),
+    "shot_margin_s": (Annotated[float, Opt("--shot-margin-s", min=0, help="no frame this close to a cut")], 0.1),
+    "min_shot_s": (Annotated[float, Opt("--min-shot-s", min=0, help="shorter shots are rejected as short")], 1.0),
+    "static_px": (Annotated[float, Opt("--static-px", min=0, help="static below this motion (px/0.1 s @320)")],
+                  0.3),
+    "zoom_ratio": (Annotated[float, Opt("--zoom-ratio", min=0, max=1, help="zoom above this zoom share")], 0.6),
+    "blur_var": (Annotated[float, Opt("--blur-var", min=0, help="blur below this Laplacian variance @320")], 20.0),
+    "rejects": (Annotated[Path | None, Opt("--rejects", help="video_id,scene,reason CSV of manual rejects "
+                                           "(default: <manifest stem>_rejects.csv beside the manifest)")], None),
+}
+DOWNLOAD = {
+    "fmt": (Annotated[str, Opt("--format", help="yt-dlp format selector")], FORMAT),
+    "retries": (Annotated[int, Opt("--retries", min=0, help="extra attempts for transient failures")], 2),
+    "backoff_s": (Annotated[float, Opt("--backoff-s", min=0, help="first backoff, doubled per attempt")], 10.0),
+    "long_backoff_s": (Annotated[float, Opt("--long-backoff-s", min=0, help="first backoff after a rate limit "
+                                            "or bot check")], 600.0),
+    "retry_failed": (Annotated[bool, Opt("--retry-failed", help="also retry permanent failures")], False),
+    "sleep_interval": (Annotated[float | None, Opt("--sleep-interval", min=0, help="yt-dlp: sleep before each "
+                                                   "download")], None),
+    "max_sleep_interval": (Annotated[float | None, Opt("--max-sleep-interval", min=0)], None),
+    "limit_rate": (Annotated[str | None, Opt("--limit-rate", help="yt-dlp: max bytes/s, e.g. 4M")], None),
+    "socket_timeout": (Annotated[float, Opt("--socket-timeout", min=1)], 30.0),
+    "cookies": (Annotated[str | None, Opt("--cookies", help="yt-dlp: Netscape cookies file")], None),
+    "cookies_from_browser": (Annotated[str | None, Opt("--cookies-from-browser", help="yt-dlp: BROWSER[:PROFILE]")],
+                             None),
+    "proxy": (Annotated[str | None, Opt("--proxy", help="yt-dlp: proxy URL")], None),
+    "extractor_args": (Annotated[list[str] | None, Opt("--extractor-args", help="yt-dlp: KEY:ARG=VAL;ARG=VAL")],
+                       None),
+}
+
+
+def _with(*groups: dict):
+    """Give a command the options of `groups` (after its MANIFEST argument); it receives them as `opts`."""
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def command(manifest: Path, **opts):
+            return fn(manifest, opts)
+
+        params = [inspect.Parameter("manifest", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                                    annotation=Annotated[Path, typer.Argument(help="manifest CSV; its file stem "
+                                                                              "names the dataset")])]
+        for group in groups:
+            params += [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=ann, default=default)
+                       for name, (ann, default) in group.items()]
+        command.__signature__ = inspect.Signature(params)
+        return command
+
+    return wrap
 
 
 def _fail(msg: str) -> typer.Exit:
@@ -62,43 +114,70 @@ def _load(manifest: Path) -> list:
         raise typer.Exit(2) from None
 
 
-def _config(manifest: Path, root: Path, jobs: int, trim_s, trim_start_s, trim_end_s, fps, keep, every,
-            image_format, jpeg_quality, val_frac, split_gap, no_seek, download: DownloadOptions | None = None):
-    from curate.pipeline import CurateConfig
-
-    if image_format not in ("jpg", "png"):
-        raise _fail(f"--image-format {image_format!r}: choose jpg or png")
-    if keep > every:
-        raise _fail(f"--keep {keep} is larger than --every {every}")
-    start = trim_start_s if trim_start_s is not None else trim_s if trim_s is not None else 300.0
-    end = trim_end_s if trim_end_s is not None else trim_s if trim_s is not None else 300.0
-    fps_str = str(int(fps)) if float(fps).is_integer() else str(fps)
-    return CurateConfig(root=root, dataset=manifest.stem, jobs=jobs, fps=fps_str, keep=keep, every=every,
-                        trim_start_s=start, trim_end_s=end, image_format=image_format, jpeg_quality=jpeg_quality,
-                        val_frac=val_frac, split_gap=split_gap, seek=not no_seek,
-                        download=download or DownloadOptions())
-
-
-def _download_options(fmt, retries, backoff_s, long_backoff_s, retry_failed, sleep_interval, max_sleep_interval,
-                      limit_rate, socket_timeout, cookies, cookies_from_browser, proxy, extractor_args):
-    ext = tuple(extractor_args or ())
+def _download_options(o: dict) -> DownloadOptions:
+    ext = tuple(o.get("extractor_args") or ())
     try:
         parse_extractor_args(ext)
     except ValueError as e:
         raise _fail(str(e)) from None
-    return DownloadOptions(format=fmt, retries=retries, backoff_s=backoff_s, long_backoff_s=long_backoff_s,
-                           retry_failed=retry_failed, sleep_interval=sleep_interval,
-                           max_sleep_interval=max_sleep_interval, limit_rate=limit_rate,
-                           socket_timeout=socket_timeout, cookies=cookies, cookies_from_browser=cookies_from_browser,
-                           proxy=proxy, extractor_args=ext)
+    d = DownloadOptions()
+    return DownloadOptions(format=o.get("fmt", d.format), retries=o.get("retries", d.retries),
+                           backoff_s=o.get("backoff_s", d.backoff_s),
+                           long_backoff_s=o.get("long_backoff_s", d.long_backoff_s),
+                           retry_failed=o.get("retry_failed", False), sleep_interval=o.get("sleep_interval"),
+                           max_sleep_interval=o.get("max_sleep_interval"), limit_rate=o.get("limit_rate"),
+                           socket_timeout=o.get("socket_timeout", d.socket_timeout), cookies=o.get("cookies"),
+                           cookies_from_browser=o.get("cookies_from_browser"), proxy=o.get("proxy"),
+                           extractor_args=ext)
 
 
-def _finish(rows, cfg, stages) -> None:
+def _config(manifest: Path, o: dict):
+    """Resolve every option group into a CurateConfig; defaults for groups a command does not take."""
+    from curate.pipeline import CurateConfig
+    from curate.scenes import DetectParams, Thresholds
+
+    o = {**{k: v for g in (BASE, FRAMES, SHOTS) for k, (_, v) in g.items()}, **o}
+    kind = o["kind"] or ("cribstv" if manifest.stem.lower().startswith("cribstv") else "slowtv")
+    if kind not in ("slowtv", "cribstv"):
+        raise _fail(f"--kind {kind!r}: choose slowtv or cribstv")
+    if o["image_format"] not in ("jpg", "png"):
+        raise _fail(f"--image-format {o['image_format']!r}: choose jpg or png")
+    if o["keep"] > o["every"]:
+        raise _fail(f"--keep {o['keep']} is larger than --every {o['every']}")
+    if o["detector"] not in ("adaptive", "content"):
+        raise _fail(f"--detector {o['detector']!r}: choose adaptive or content")
+    trim = o["trim_s"] if o["trim_s"] is not None else 300.0
+    start = o["trim_start_s"] if o["trim_start_s"] is not None else trim
+    end = o["trim_end_s"] if o["trim_end_s"] is not None else trim
+    rejects = o["rejects"] or manifest.with_name(f"{manifest.stem}_rejects.csv")
+    if o["rejects"] and not rejects.is_file():
+        raise _fail(f"--rejects {rejects}: no such file")
+    fps = o["fps"]
+    return CurateConfig(
+        root=o["root"], dataset=manifest.stem, kind=kind, jobs=o["jobs"],
+        fps=str(int(fps)) if float(fps).is_integer() else str(fps), keep=o["keep"], every=o["every"],
+        trim_start_s=start, trim_end_s=end, image_format=o["image_format"], jpeg_quality=o["jpeg_quality"],
+        val_frac=o["val_frac"], split_gap=o["split_gap"], seek=not o["no_seek"], download=_download_options(o),
+        detect=DetectParams(detector=o["detector"], threshold=o["threshold"], detect_width=o["detect_width"],
+                            margin_s=o["shot_margin_s"]),
+        thresholds=Thresholds(min_shot_s=o["min_shot_s"], static_px=o["static_px"], zoom_ratio=o["zoom_ratio"],
+                              blur_var=o["blur_var"]),
+        rejects=rejects if rejects.is_file() else None, shot_train_frac=o["shot_train_frac"])
+
+
+def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
     from curate.pipeline import console, run
     from curate.report import print_summary, stats, write_report
 
+    rows = _load(manifest)
+    cfg = _config(manifest, opts)
     cfg.data_dir.mkdir(parents=True, exist_ok=True)
-    videos, frames = run(rows, cfg, stages)
+    try:
+        videos, frames = run(rows, cfg, stages)
+    except ManifestError as e:  # the rejects file
+        for line in e.problems:
+            typer.echo(f"error: {line}", err=True)
+        raise typer.Exit(2) from None
     s = stats(videos, frames, float(cfg.fps))
     write_report(s, cfg.data_dir)
     print_summary(s, cfg.dataset, console)
@@ -106,65 +185,42 @@ def _finish(rows, cfg, stages) -> None:
 
 
 @app.command("all")
-def all_(manifest: Manifest, root: Root = Path("data"), jobs: Jobs = 1, trim_s: TrimS = None,
-         trim_start_s: TrimStart = None, trim_end_s: TrimEnd = None, fps: Fps = 10, keep: Keep = 100,
-         every: Every = 250, image_format: ImageFormat = "jpg", jpeg_quality: Quality = 95,
-         val_frac: ValFrac = 0.9, split_gap: SplitGap = 100, no_seek: NoSeek = False, fmt: Format = FORMAT,
-         retries: Retries = 2, backoff_s: Backoff = 10.0, long_backoff_s: LongBackoff = 600.0,
-         retry_failed: RetryFailed = False, sleep_interval: Sleep = None, max_sleep_interval: MaxSleep = None,
-         limit_rate: LimitRate = None, socket_timeout: Timeout = 30.0, cookies: Cookies = None,
-         cookies_from_browser: Browser = None, proxy: Proxy = None, extractor_args: ExtArgs = None) -> None:
-    """Download -> frames -> index: writes ROOT/<dataset>/index/{videos,frames}.parquet."""
-    rows = _load(manifest)
-    dl = _download_options(fmt, retries, backoff_s, long_backoff_s, retry_failed, sleep_interval,
-                           max_sleep_interval, limit_rate, socket_timeout, cookies, cookies_from_browser, proxy,
-                           extractor_args)
-    cfg = _config(manifest, root, jobs, trim_s, trim_start_s, trim_end_s, fps, keep, every, image_format,
-                  jpeg_quality, val_frac, split_gap, no_seek, dl)
-    _finish(rows, cfg, ("download", "frames"))
+@_with(BASE, FRAMES, SHOTS, DOWNLOAD)
+def all_(manifest: Path, opts: dict) -> None:
+    """Download -> [shots, CribsTV] -> frames -> index: writes ROOT/<dataset>/index/*.parquet."""
+    _run(manifest, opts, ("download", "scenes", "frames"))
 
 
 @app.command()
-def download(manifest: Manifest, root: Root = Path("data"), jobs: Jobs = 1, fmt: Format = FORMAT,
-             retries: Retries = 2, backoff_s: Backoff = 10.0, long_backoff_s: LongBackoff = 600.0,
-             retry_failed: RetryFailed = False, sleep_interval: Sleep = None, max_sleep_interval: MaxSleep = None,
-             limit_rate: LimitRate = None, socket_timeout: Timeout = 30.0, cookies: Cookies = None,
-             cookies_from_browser: Browser = None, proxy: Proxy = None, extractor_args: ExtArgs = None) -> None:
+@_with(BASE, DOWNLOAD)
+def download(manifest: Path, opts: dict) -> None:
     """Download (or verify local files) only, then refresh the index."""
-    rows = _load(manifest)
-    dl = _download_options(fmt, retries, backoff_s, long_backoff_s, retry_failed, sleep_interval,
-                           max_sleep_interval, limit_rate, socket_timeout, cookies, cookies_from_browser, proxy,
-                           extractor_args)
-    cfg = _config(manifest, root, jobs, None, None, None, 10, 100, 250, "jpg", 95, 0.9, 100, False, dl)
-    _finish(rows, cfg, ("download",))
+    _run(manifest, opts, ("download",))
 
 
 @app.command()
-def frames(manifest: Manifest, root: Root = Path("data"), jobs: Jobs = 1, trim_s: TrimS = None,
-           trim_start_s: TrimStart = None, trim_end_s: TrimEnd = None, fps: Fps = 10, keep: Keep = 100,
-           every: Every = 250, image_format: ImageFormat = "jpg", jpeg_quality: Quality = 95,
-           val_frac: ValFrac = 0.9, split_gap: SplitGap = 100, no_seek: NoSeek = False) -> None:
+@_with(BASE, FRAMES, SHOTS)
+def scenes(manifest: Path, opts: dict) -> None:
+    """CribsTV: detect and measure the shots of every downloaded video, then refresh the index."""
+    _run(manifest, opts, ("scenes",))
+
+
+@app.command()
+@_with(BASE, FRAMES, SHOTS)
+def frames(manifest: Path, opts: dict) -> None:
     """Extract frames of every downloaded video, then refresh the index."""
-    rows = _load(manifest)
-    cfg = _config(manifest, root, jobs, trim_s, trim_start_s, trim_end_s, fps, keep, every, image_format,
-                  jpeg_quality, val_frac, split_gap, no_seek)
-    _finish(rows, cfg, ("frames",))
+    _run(manifest, opts, ("frames",))
 
 
 @app.command()
-def index(manifest: Manifest, root: Root = Path("data"), trim_s: TrimS = None, trim_start_s: TrimStart = None,
-          trim_end_s: TrimEnd = None, fps: Fps = 10, keep: Keep = 100, every: Every = 250,
-          image_format: ImageFormat = "jpg", jpeg_quality: Quality = 95, val_frac: ValFrac = 0.9,
-          split_gap: SplitGap = 100) -> None:
-    """Rebuild the Parquet indexes from what the other stages committed (the frame options must match)."""
-    rows = _load(manifest)
-    cfg = _config(manifest, root, 1, trim_s, trim_start_s, trim_end_s, fps, keep, every, image_format,
-                  jpeg_quality, val_frac, split_gap, False)
-    _finish(rows, cfg, ())
+@_with(BASE, FRAMES, SHOTS)
+def index(manifest: Path, opts: dict) -> None:
+    """Rebuild the Parquet indexes from what the other stages committed (frame options must match)."""
+    _run(manifest, opts, ())
 
 
 @app.command()
-def validate(manifest: Manifest) -> None:
+def validate(manifest: Annotated[Path, typer.Argument(help="manifest CSV")]) -> None:
     """Check a manifest and print its row count per category."""
     from collections import Counter
 

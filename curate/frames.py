@@ -26,7 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from curate.index import FRAME_PART
-from curate.sampling import exact, grid_window, kept_blocks
+from curate.sampling import exact, grid_window, kept_blocks, shot_blocks
 from curate.util import atomic_write_json, read_json, tmp_name
 from curate.video import VideoError, duration, sample_displayed
 
@@ -36,8 +36,13 @@ PART = "_frames.parquet"
 
 @dataclass(frozen=True)
 class FrameParams:
-    """Everything that changes which images are written; a change re-extracts the video."""
+    """Everything that changes which images are written; a change re-extracts the video.
 
+    ``kind="slowtv"`` keeps `keep` of every `every` grid frames after the trims; ``kind="cribstv"`` keeps
+    every grid frame inside each of `shots` (``(scene, start_s, end_s)``, the kept shots), no trim.
+    """
+
+    kind: str = "slowtv"
     fps: str = "10"
     keep: int = 100
     every: int = 250
@@ -46,6 +51,8 @@ class FrameParams:
     image_format: str = "jpg"
     jpeg_quality: int = 95
     png_compress_level: int = 3
+    shots: tuple[tuple[int, float, float], ...] = ()
+    shot_margin_s: float = 0.1
     source_sha256: str = ""
 
     def key(self) -> str:
@@ -80,8 +87,11 @@ def _encode(frame, path: Path, params: FrameParams) -> None:
 def _write_images(task: FrameTask) -> list[dict]:
     p = task.params
     fps = exact(p.fps)
-    window = grid_window(duration(task.source), exact(p.trim_start_s), exact(p.trim_end_s), fps)
-    blocks = kept_blocks(window, fps, p.keep, p.every)
+    if p.kind == "cribstv":
+        blocks = shot_blocks(list(p.shots), fps, p.shot_margin_s)
+    else:
+        window = grid_window(duration(task.source), exact(p.trim_start_s), exact(p.trim_end_s), fps)
+        blocks = kept_blocks(window, fps, p.keep, p.every)
     rows: list[dict] = []
     in_flight: deque[Future] = deque()
     made_dirs: set[int] = set()
@@ -117,7 +127,9 @@ def extract_video(task: FrameTask) -> dict:
     task.out_dir.mkdir(parents=True)
     try:
         rows = _write_images(task)
-        if not rows:
+        if not rows and task.params.kind == "cribstv":
+            result.update(status="no_shots", error="no shot passed the filters")
+        elif not rows:
             result.update(status="too_short", error="no frame left after trimming "
                           f"{task.params.trim_start_s} s + {task.params.trim_end_s} s")
     except VideoError as e:

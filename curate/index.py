@@ -71,6 +71,24 @@ VIDEOS = pa.schema([
     ("k_source", pa.string()),
 ])
 
+# CribsTV: one row per detected shot, kept or not, with the measurements behind its verdict.
+SCENES = pa.schema([
+    ("video_id", pa.string()),
+    ("scene", pa.int32()),
+    ("start_s", pa.float64()),
+    ("end_s", pa.float64()),
+    ("n_frames", pa.int64()),
+    ("keep", pa.bool_()),
+    ("reject_reason", pa.string()),  # short, static, blur, zoom, manual or null
+    ("note", pa.string()),  # the reviewer's reason from the rejects file
+    ("split", pa.string()),  # train / val for kept shots
+    ("thumbnail", pa.string()),  # first-frame thumbnail, relative to the data root
+    ("motion_px", pa.float64()),
+    ("zoom_ratio", pa.float64()),
+    ("zoom_inliers", pa.float64()),
+    ("sharpness", pa.float64()),
+])
+
 SPLITS = ("train", "val", "gap")
 
 

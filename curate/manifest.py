@@ -2,7 +2,8 @@
 
 Columns: ``video_id``, ``url`` or ``path`` (one of them per row), ``category``, ``subcategory``, and
 optional ``seq`` (the original 5-digit sequence number), ``trim_start_s``, ``trim_end_s``. A ``path`` is
-a local video file, relative to the manifest's folder unless absolute.
+a local video file, relative to the manifest's folder unless absolute. Lines starting with ``#`` are
+comments.
 """
 
 from __future__ import annotations
@@ -118,18 +119,21 @@ def read_manifest(path: str | Path) -> list[ManifestRow]:
         text = path.read_text(encoding="utf-8-sig")
     except OSError as e:
         raise ManifestError([f"{path}: cannot read manifest ({e.strerror or e})"]) from None
-    reader = csv.DictReader(text.splitlines())
+    # lines starting with '#' are comments (the CribsTV template rows); line numbers stay the file's own
+    numbered = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
+                if ln.strip() and not ln.lstrip().startswith("#")]
+    if not numbered:
+        raise ManifestError([f"{path}: manifest is empty"])
+    reader = csv.DictReader([ln for _, ln in numbered])
     header = [h.strip() for h in (reader.fieldnames or [])]
     missing = [c for c in REQUIRED if c not in header]
     if "url" not in header and "path" not in header:
         missing.append("url or path")
     if missing:
-        raise ManifestError([f"{path}:1: missing column(s): {', '.join(missing)}"])
+        raise ManifestError([f"{path}:{numbered[0][0]}: missing column(s): {', '.join(missing)}"])
     reader.fieldnames = header
     rows, problems, seen = [], [], {}
-    for number, raw in enumerate(reader, start=2):
-        if not any((v or "").strip() for v in raw.values() if isinstance(v, str)):
-            continue  # blank line
+    for (number, _), raw in zip(numbered[1:], reader):
         row, errors = parse_row(raw, number, path.parent)
         if row is not None and row.video_id in seen:
             errors = [f"duplicate video_id {row.video_id!r} (first on line {seen[row.video_id]})"]
@@ -140,5 +144,5 @@ def read_manifest(path: str | Path) -> list[ManifestRow]:
     if problems:
         raise ManifestError(problems)
     if not rows:
-        raise ManifestError([f"{path}: manifest has no rows"])
+        raise ManifestError([f"{path}: manifest has no rows (lines starting with # are comments)"])
     return rows

@@ -1,4 +1,4 @@
-"""The curate stages over a manifest: download -> frames -> index, each a per-video worker run in a pool.
+"""The curate stages over a manifest: download -> [shots] -> frames -> index, per-video workers in a pool.
 
 Each worker takes one task and returns a status dict; failures are values, never exceptions that stop
 the run. Every stage reads only what earlier stages committed to disk, so any stage can be rerun alone
@@ -11,23 +11,30 @@ import json
 import sys
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from curate.contact import write_html, write_png
 from curate.download import DownloadOptions, DownloadTask, fetch_video, invalidate
 from curate.frames import DONE, PART, FrameParams, FrameTask, extract_video
-from curate.index import FRAMES, VIDEOS, index_dir, write_table
+from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_table
 from curate.manifest import ManifestRow
-from curate.sampling import assign_splits
+from curate.sampling import assign_shot_splits, assign_splits
+from curate.scenes import DetectParams, ShotTask, Thresholds, detect_video
+from curate.shots import decide, kept_bounds, read_rejects, unknown_rejects
 from curate.status import OK
 from curate.util import atomic_write_json, read_json, sweep_tmp
 
 console = Console(stderr=True)
+
+
+CRIBS_K = (650.0, 650.0, 640.0, 360.0, 1280, 720)  # fx, fy, cx, cy at width, height: CribsTV's fixed camera
 
 
 @dataclass(frozen=True)
@@ -36,6 +43,7 @@ class CurateConfig:
 
     root: Path = Path("data")
     dataset: str = "slowtv"
+    kind: str = "slowtv"  # or "cribstv": shots instead of trim + 100-of-250
     jobs: int = 1
     fps: str = "10"
     keep: int = 100
@@ -50,6 +58,10 @@ class CurateConfig:
     min_seek_gap_s: float = 5.0
     encode_threads: int = 2
     download: DownloadOptions = field(default_factory=DownloadOptions)
+    detect: DetectParams = field(default_factory=DetectParams)
+    thresholds: Thresholds = field(default_factory=Thresholds)
+    rejects: Path | None = None
+    shot_train_frac: float = 0.95
 
     @property
     def data_dir(self) -> Path:
@@ -59,12 +71,63 @@ class CurateConfig:
     def videos_dir(self) -> Path:
         return self.data_dir / "videos"
 
-    def frame_params(self, row: ManifestRow, sha256: str) -> FrameParams:
+    @property
+    def contact_dir(self) -> Path:
+        return self.data_dir / "report" / "contact"
+
+    def frame_params(self, row: ManifestRow, sha256: str, shots: tuple = ()) -> FrameParams:
+        common = {"fps": str(self.fps), "image_format": self.image_format, "jpeg_quality": self.jpeg_quality,
+                  "source_sha256": sha256}
+        if self.kind == "cribstv":
+            return FrameParams(kind="cribstv", trim_start_s="0", trim_end_s="0", keep=1, every=1, shots=shots,
+                               shot_margin_s=self.detect.margin_s, **common)
         start = self.trim_start_s if row.trim_start_s is None else row.trim_start_s
         end = self.trim_end_s if row.trim_end_s is None else row.trim_end_s
-        return FrameParams(fps=str(self.fps), keep=self.keep, every=self.every, trim_start_s=str(start),
-                           trim_end_s=str(end), image_format=self.image_format, jpeg_quality=self.jpeg_quality,
-                           source_sha256=sha256)
+        return FrameParams(keep=self.keep, every=self.every, trim_start_s=str(start), trim_end_s=str(end), **common)
+
+    def shot_task(self, row: ManifestRow, rec: dict) -> ShotTask:
+        params = replace(self.detect, source_sha256=rec.get("sha256", ""))
+        return ShotTask(row.video_id, self.videos_dir / rec["file"], self.data_dir / "scenes" / f"{row.video_id}.json",
+                        self.contact_dir / row.video_id, params)
+
+
+@dataclass
+class Plan:
+    """What is known about one row from disk: its records and, when it can be extracted, its frame params."""
+
+    row: ManifestRow
+    rec: dict
+    status: str
+    error: str | None
+    params: FrameParams | None = None
+    shots: list[dict] = field(default_factory=list)  # CribsTV: detected shots with keep / reject_reason
+
+
+def plan(row: ManifestRow, cfg: CurateConfig, rejects: dict) -> Plan:
+    rec = read_json(cfg.videos_dir / f"{row.video_id}.json") or {}
+    status = rec.get("status", "not_downloaded")
+    if status != OK:
+        return Plan(row, rec, status, rec.get("error"))
+    if cfg.kind != "cribstv":
+        return Plan(row, rec, OK, None, cfg.frame_params(row, rec.get("sha256", "")))
+    task = cfg.shot_task(row, rec)
+    found = read_json(task.out)
+    if not found or found.get("key") != task.params.key():
+        return Plan(row, rec, "not_detected", "shots not detected yet (or with other settings): run `kbr curate "
+                    "scenes`")
+    if found["status"] != OK:
+        return Plan(row, rec, found["status"], found["error"])
+    shots = decide(row.video_id, found["shots"], cfg.thresholds, rejects)
+    return Plan(row, rec, OK, None, cfg.frame_params(row, rec.get("sha256", ""), kept_bounds(shots)), shots)
+
+
+def plans(rows: list[ManifestRow], cfg: CurateConfig) -> list[Plan]:
+    rejects = read_rejects(cfg.rejects) if cfg.rejects and cfg.kind == "cribstv" else {}
+    out = [plan(row, cfg, rejects) for row in rows]
+    if rejects:
+        for msg in unknown_rejects(rejects, {p.row.video_id: len(p.shots) for p in out if p.shots}):
+            console.print(f"[yellow]warning: {msg}")
+    return out
 
 
 def run_pool(fn: Callable[[object], dict], tasks: list, jobs: int, label: str) -> list[dict]:
@@ -100,18 +163,21 @@ def download_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
     return run_pool(fetch_video, tasks, cfg.jobs, "download")
 
 
-def _frame_task(row: ManifestRow, rec: dict, cfg: CurateConfig) -> FrameTask:
-    return FrameTask(row.video_id, cfg.videos_dir / rec["file"], cfg.root, cfg.data_dir / "frames" / row.video_id,
-                     cfg.frame_params(row, rec.get("sha256", "")), cfg.seek, cfg.min_seek_gap_s, cfg.encode_threads)
-
-
-def frames_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
-    """Extract frames for every row whose download is ``ok``; other rows are left as they are."""
-    todo = []
+def scenes_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
+    """CribsTV: detect and measure the shots of every downloaded video."""
+    tasks = []
     for row in rows:
         rec = read_json(cfg.videos_dir / f"{row.video_id}.json") or {}
         if rec.get("status") == OK:
-            todo.append(_frame_task(row, rec, cfg))
+            tasks.append(cfg.shot_task(row, rec))
+    return run_pool(detect_video, tasks, cfg.jobs, "shots")
+
+
+def frames_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
+    """Extract frames for every row that can be (downloaded, and for CribsTV with detected shots)."""
+    todo = [FrameTask(p.row.video_id, cfg.videos_dir / p.rec["file"], cfg.root,
+                      cfg.data_dir / "frames" / p.row.video_id, p.params, cfg.seek, cfg.min_seek_gap_s,
+                      cfg.encode_threads) for p in plans(rows, cfg) if p.params is not None]
     results = run_pool(extract_video, todo, cfg.jobs, "frames")
     for res in results:
         if res["status"] == "corrupt":
@@ -119,16 +185,26 @@ def frames_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
     return results
 
 
-def _video_row(row: ManifestRow, rec: dict, done: dict | None, cfg: CurateConfig, key: str | None) -> dict:
-    status, error = rec.get("status", "not_downloaded"), rec.get("error")
+def default_k(cfg: CurateConfig, width: int | None, height: int | None) -> tuple:
+    """(fx, fy, cx, cy, k_source) at the stored size: CribsTV's fixed camera, else unknown (nulls)."""
+    if cfg.kind != "cribstv" or not width or not height:
+        return None, None, None, None, None
+    fx, fy, cx, cy, w0, h0 = CRIBS_K
+    return fx * width / w0, fy * height / h0, cx * width / w0, cy * height / h0, "default"
+
+
+def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:
+    row, rec = p.row, p.rec
+    status, error = p.status, p.error
     if status == OK:
         if not done:
             status, error = "not_extracted", "download ok, frames not extracted yet"
-        elif done.get("key") != key:
+        elif done.get("key") != p.params.key():
             status, error = "stale", "frames were made with other parameters: run `kbr curate frames`"
         else:
             status, error = done["status"], done["error"]
-    params = cfg.frame_params(row, "")
+    params = p.params or cfg.frame_params(row, "")
+    fx, fy, cx, cy, k_source = default_k(cfg, rec.get("width"), rec.get("height"))
     return {
         "video_id": row.video_id, "seq": row.seq, "url": row.url, "path": str(row.path) if row.path else None,
         "category": row.category, "subcategory": row.subcategory, "status": status, "error": error,
@@ -137,39 +213,69 @@ def _video_row(row: ManifestRow, rec: dict, done: dict | None, cfg: CurateConfig
         "format_id": rec.get("format_id"), "bytes": rec.get("bytes"), "sha256": rec.get("sha256"),
         "downloader_version": rec.get("downloader_version"), "trim_start_s": float(params.trim_start_s),
         "trim_end_s": float(params.trim_end_s), "n_frames": done["n_frames"] if status == OK else 0,
-        "fx": None, "fy": None, "cx": None, "cy": None, "k_source": None,
+        "fx": fx, "fy": fy, "cx": cx, "cy": cy, "k_source": k_source,
     }
 
 
-def _frame_rows(part: pa.Table, row: ManifestRow, vrow: dict, cfg: CurateConfig) -> pa.Table:
+def _shot_splits(p: Plan, cfg: CurateConfig) -> dict[int, str]:
+    kept = [s["scene"] for s in p.shots if s["keep"]]
+    return dict(zip(kept, assign_shot_splits(len(kept), cfg.shot_train_frac)))
+
+
+def _frame_rows(part: pa.Table, p: Plan, vrow: dict, cfg: CurateConfig) -> pa.Table:
     part = part.sort_by([("frame", "ascending")])
     n = part.num_rows
     cols = {name: part.column(name) for name in part.column_names}
-    const = {"dataset": cfg.dataset, "category": row.category, "subcategory": row.subcategory,
+    const = {"dataset": cfg.dataset, "category": p.row.category, "subcategory": p.row.subcategory,
              "fx": vrow["fx"], "fy": vrow["fy"], "cx": vrow["cx"], "cy": vrow["cy"]}
     for name, value in const.items():
         cols[name] = pa.array([value] * n, FRAMES.field(name).type)
-    cols["split"] = pa.array(assign_splits(n, cfg.val_frac, cfg.split_gap), pa.string())
+    if cfg.kind == "cribstv":
+        by_shot = _shot_splits(p, cfg)
+        splits = [by_shot[s] for s in cols["segment"].to_pylist()]
+    else:
+        splits = assign_splits(n, cfg.val_frac, cfg.split_gap)
+    cols["split"] = pa.array(splits, pa.string())
     return pa.table({f.name: cols[f.name].cast(f.type) for f in FRAMES}, schema=FRAMES)
 
 
+def _scene_rows(p: Plan, part: pa.Table | None, cfg: CurateConfig) -> list[dict]:
+    counts: dict[int, int] = {}
+    if part is not None:
+        for seg in part.column("segment").to_pylist():
+            counts[seg] = counts.get(seg, 0) + 1
+    splits = _shot_splits(p, cfg)
+    thumbs = (cfg.contact_dir / p.row.video_id).relative_to(cfg.root)
+    return [{"video_id": p.row.video_id, "scene": s["scene"], "start_s": s["start_s"], "end_s": s["end_s"],
+             "n_frames": counts.get(s["scene"], 0), "keep": s["keep"], "reject_reason": s["reject_reason"],
+             "note": s["note"], "split": splits.get(s["scene"]),
+             "thumbnail": (thumbs / s["thumbnail"]).as_posix() if s["thumbnail"] else None,
+             "motion_px": s["motion_px"], "zoom_ratio": s["zoom_ratio"], "zoom_inliers": s["zoom_r2"],
+             "sharpness": float(np.median(s["sharpness"])) if s["sharpness"] else None} for s in p.shots]
+
+
 def index_stage(rows: list[ManifestRow], cfg: CurateConfig) -> tuple[pa.Table, pa.Table]:
-    """Gather every row's committed records into ``index/videos.parquet`` and ``index/frames.parquet``."""
-    vrows, parts = [], []
-    for row in rows:
-        rec = read_json(cfg.videos_dir / f"{row.video_id}.json") or {}
-        frames_dir = cfg.data_dir / "frames" / row.video_id
-        done = read_json(frames_dir / DONE)
-        key = cfg.frame_params(row, rec.get("sha256", "")).key() if rec.get("status") == OK else None
-        vrow = _video_row(row, rec, done, cfg, key)
+    """Gather every row's committed records into ``index/{videos,frames}.parquet`` (+ ``scenes`` for CribsTV)."""
+    vrows, parts, scenes = [], [], []
+    for p in plans(rows, cfg):
+        frames_dir = cfg.data_dir / "frames" / p.row.video_id
+        vrow = _video_row(p, read_json(frames_dir / DONE), cfg)
         vrows.append(vrow)
+        part = None
         if vrow["status"] == OK:
-            parts.append(_frame_rows(pq.read_table(frames_dir / PART), row, vrow, cfg))
+            part = pq.read_table(frames_dir / PART)
+            parts.append(_frame_rows(part, p, vrow, cfg))
+        if p.shots:
+            scenes += _scene_rows(p, part, cfg)
+            write_html(p.row.video_id, p.shots, cfg.contact_dir)
+            write_png(p.row.video_id, p.shots, cfg.contact_dir)
     videos = pa.Table.from_pylist(vrows, schema=VIDEOS)
     frames = pa.concat_tables(parts) if parts else FRAMES.empty_table()
     out = index_dir(cfg.root, cfg.dataset)
     write_table(videos, out / "videos.parquet")
     write_table(frames, out / "frames.parquet")
+    if cfg.kind == "cribstv":
+        write_table(pa.Table.from_pylist(scenes, schema=SCENES), out / "scenes.parquet")
     atomic_write_json(out / "config.json", config_dict(cfg))
     return videos, frames
 
@@ -188,6 +294,8 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str]) -> tu
         sweep_tmp(folder)  # leftovers of a killed run; frame folders are swept per video
     if "download" in stages:
         download_stage(rows, cfg)
+    if "scenes" in stages and cfg.kind == "cribstv":
+        scenes_stage(rows, cfg)
     if "frames" in stages:
         frames_stage(rows, cfg)
     return index_stage(rows, cfg)

@@ -5,6 +5,10 @@ start of the video stream. Frames inside the trimmed window ``trim_start <= t < 
 are numbered ``i = k - k0`` from the first one, ``k0 = ceil(trim_start * fps)``; with a trim that is a
 multiple of ``1 / fps`` (the default 300 s) this is exactly ``t = trim_start + i / fps``. Frame ``i`` is
 kept when ``i mod every < keep``; each kept run of `keep` frames is one segment, ``segment = i // every``.
+
+CribsTV instead keeps every grid frame strictly inside a kept shot, ``start + margin <= t < end - margin``
+(the margin keeps a frame detected one source frame off from straddling the cut), and each shot is one
+segment, numbered by its shot number.
 """
 
 from __future__ import annotations
@@ -47,6 +51,32 @@ def kept_blocks(window: range, fps: Fraction, keep: int, every: int) -> list[lis
         if ticks:
             blocks.append(ticks)
     return blocks
+
+
+def shot_ticks(start_s: float, end_s: float, margin_s: float, fps: Fraction = Fraction(10)) -> range:
+    """Grid frames k (t = k / fps) strictly inside a shot: start + margin <= t < end - margin."""
+    k0 = math.ceil((exact(start_s) + exact(margin_s)) * fps)
+    k1 = math.ceil((exact(end_s) - exact(margin_s)) * fps)
+    return range(k0, max(k0, k1))
+
+
+def shot_blocks(shots: list[tuple[int, float, float]], fps: Fraction, margin_s: float) -> list[list[Tick]]:
+    """The ticks of each kept shot ``(scene, start_s, end_s)`` as one block; segment = scene number."""
+    blocks = []
+    for scene, start, end in shots:
+        ks = shot_ticks(start, end, margin_s, fps)
+        if len(ks):
+            blocks.append([Tick(k, k / fps, k - ks.start, scene) for k in ks])
+    return blocks
+
+
+def assign_shot_splits(n_shots: int, train_frac: float = 0.95) -> list[str]:
+    """Split labels for a video's kept shots in time order: the first `train_frac` of them train, the rest val.
+
+    At least one shot goes to train whenever there is one (CribsTV's rule, applied per video).
+    """
+    n_train = min(n_shots, max(1, int(exact(train_frac) * n_shots))) if n_shots else 0
+    return ["train"] * n_train + ["val"] * (n_shots - n_train)
 
 
 def assign_splits(n: int, val_frac: float = 0.9, gap: int = 100) -> list[str]:

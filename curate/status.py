@@ -9,7 +9,7 @@ import re
 
 OK = "ok"
 PERMANENT = frozenset({"unavailable", "private", "removed", "not_found", "format_missing", "age_restricted",
-                       "geo_blocked", "too_short", "live"})
+                       "geo_blocked", "too_short", "no_shots", "live"})
 TRANSIENT = frozenset({"rate_limited", "bot_check", "http_error", "timeout", "corrupt", "download_error",
                        "missing_file", "io_error"})
 LONG_BACKOFF = frozenset({"rate_limited", "bot_check"})

@@ -1,9 +1,13 @@
 """Synthetic fixture videos with ground truth, shared by the tests, the demo and the benchmarks.
 
-Every rendered frame shows a smooth low-frequency texture seen through a camera that pans along a
-smooth path, plus a machine-readable strip across the top that encodes the source frame number
-(16 black/white blocks, most significant bit first). `read_code` recovers the number from a decoded
-or JPEG-compressed image, so a test can tell exactly which source frame an extracted image came from.
+Every rendered frame shows a random texture seen through a camera that pans along a smooth path, plus
+a machine-readable strip across the top that encodes the source frame number (16 black/white blocks,
+most significant bit first, Gray-coded so that consecutive frames differ in one block only and the
+strip never looks like a cut). `read_code` recovers the number from a decoded or JPEG-compressed
+image, so a test can tell exactly which source frame an extracted image came from.
+
+`render_tour` renders an edited real-estate-style tour: shots joined by hard cuts at known frames,
+with camera motion chosen per shot (pan, static, zoom, blurred pan) for the CribsTV shot filters.
 
 Run ``python -m tests.synth demo OUT`` to write the bundled demo (videos + a manifest with a ``path``
 column).
@@ -38,19 +42,25 @@ class Rendered:
         return self.pts_s[-1] + (float(1 / self.fps) if self.fps else 0.0)
 
 
-def texture(width: int, height: int, seed: int = 0) -> np.ndarray:
-    """A smooth random RGB texture, (H, W, 3) uint8, cheap for H.264 yet full of gradients."""
+def texture(width: int, height: int, seed: int = 0, detail: bool = False) -> np.ndarray:
+    """A random RGB texture, (H, W, 3) uint8: smooth gradients, plus sharp edges when `detail`."""
     rng = np.random.default_rng(seed)
     layers = []
     for cells in (6, 24):
         small = rng.integers(0, 256, size=(max(2, cells * height // width), cells, 3))
         layers.append(np.asarray(Image.fromarray(small.astype(np.uint8)).resize((width, height), Image.BICUBIC)))
     img = 0.65 * layers[0].astype(np.float32) + 0.35 * layers[1].astype(np.float32)
+    if detail:  # furniture-like rectangles with hard edges: what a sharp indoor frame has plenty of
+        for _ in range(width * height // 900):
+            x, y = rng.integers(0, width), rng.integers(0, height)
+            w, h = rng.integers(3, 24, size=2)
+            img[y : y + h, x : x + w] = rng.integers(0, 256, size=3)
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def draw_code(img: np.ndarray, value: int) -> None:
-    """Draw `value` as CODE_BITS blocks along the top of `img` (H, W, 3) in place."""
+    """Draw `value` (Gray-coded) as CODE_BITS blocks along the top of `img` (H, W, 3) in place."""
+    value ^= value >> 1
     h, w = img.shape[:2]
     strip, block = max(8, h // 8), w // CODE_BITS
     for bit in range(CODE_BITS):
@@ -67,6 +77,10 @@ def read_code(img: np.ndarray) -> int:
         y0, y1 = strip // 4, 3 * strip // 4
         x0, x1 = bit * block + block // 4, (bit + 1) * block - block // 4
         value = (value << 1) | int(img[y0:y1, x0:x1].mean() > 127)
+    shift = value >> 1
+    while shift:  # Gray code back to binary
+        value ^= shift
+        shift >>= 1
     return value
 
 
@@ -131,6 +145,58 @@ def render_video(
         for packet in stream.encode():
             out.mux(packet)
     return Rendered(path, tuple(float(t) for t in times), rate, size)
+
+
+@dataclass(frozen=True)
+class Shot:
+    """One shot of a tour: `kind` is pan, static, zoom or blur (a pan seen through a defocused lens)."""
+
+    kind: str
+    n_frames: int
+
+
+def _shot_frame(tex: np.ndarray, shot: Shot, j: int, size: tuple[int, int]) -> np.ndarray:
+    width, height = size
+    if shot.kind == "zoom":  # scale about the image centre, 1.0 -> 1.6 over the shot
+        s = 1.0 + 0.6 * j / max(1, shot.n_frames - 1)
+        cw, ch = width / s, height / s
+        x0, y0 = (tex.shape[1] - cw) / 2, (tex.shape[0] - ch) / 2
+        img = Image.fromarray(tex).resize(size, Image.BILINEAR, box=(x0, y0, x0 + cw, y0 + ch))
+        return np.asarray(img).copy()
+    x, y = (0, 0) if shot.kind == "static" else (2 * j, j // 2)
+    img = tex[y : y + height, x : x + width].copy()
+    if shot.kind == "blur":
+        from PIL import ImageFilter
+
+        img = np.asarray(Image.fromarray(img).filter(ImageFilter.GaussianBlur(3))).copy()
+    return img
+
+
+def render_tour(path: str | Path, shots: list[Shot], *, fps: int = 30, size: tuple[int, int] = (320, 180),
+                gop: int = 60, seed: int = 0, crf: int = 20) -> tuple[Rendered, list[int]]:
+    """Render shots joined by hard cuts; returns the clip and the first source frame of every shot."""
+    width, height = size
+    starts, n = [], 0
+    for shot in shots:
+        starts.append(n)
+        n += shot.n_frames
+    textures = [texture(width + 2 * s.n_frames + 8, height + s.n_frames // 2 + 8, seed + 10 * i, detail=True)
+                for i, s in enumerate(shots)]
+    with av.open(str(path), "w", options={"movflags": "faststart"}) as out:
+        stream = out.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        stream.options = {"crf": str(crf), "preset": "veryfast", "g": str(gop)}
+        i = 0
+        for shot, tex in zip(shots, textures):
+            for j in range(shot.n_frames):
+                img = _shot_frame(tex, shot, j, size)
+                draw_code(img, i)
+                for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                    out.mux(packet)
+                i += 1
+        for packet in stream.encode():
+            out.mux(packet)
+    return Rendered(Path(path), tuple(k / fps for k in range(n)), Fraction(fps), size), starts
 
 
 def write_demo(out: Path) -> Path:
