@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 JOBS   ?= 2
 ROOT   ?= data
 
-.PHONY: setup demo test dataset bench lint clean-demo
+.PHONY: setup demo test dataset cribstv bench lint clean-demo
 
 setup: $(VENV)/.installed
 
@@ -13,13 +13,16 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade --quiet pip
 	$(BIN)/pip install --quiet -c constraints.txt -e ".[all,dev]"
-	$(BIN)/python -c "import av, yt_dlp, pyarrow, torch, torchvision, timm, kornia; print('kbr: environment ok')"
+	$(BIN)/pip install --quiet --no-deps -c constraints.txt "scenedetect>=0.7,<0.8"
+	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, torch, torchvision, timm, kornia; \
+		print('kbr: environment ok, OpenCV', cv2.__version__, 'PySceneDetect', scenedetect.__version__)"
 	touch $@
 
-# The bundled demo: renders three short clips and curates them end to end (no network needed).
+# The bundled demo: renders three short clips and a tour, and curates them end to end (no network needed).
 demo: setup
 	$(BIN)/python -m tests.synth demo demo/videos
 	$(BIN)/kbr curate all demo/videos/demo.csv --root demo/data --jobs $(JOBS) --split-gap 10
+	$(BIN)/kbr curate all demo/videos/cribstv_demo.csv --root demo/data --jobs $(JOBS)
 
 test: setup
 	$(BIN)/ruff check .
@@ -29,8 +32,13 @@ test: setup
 dataset: setup
 	$(BIN)/kbr curate all manifests/slowtv.csv --root $(ROOT) --jobs $(JOBS)
 
+# CribsTV from your own tour list (manifests/cribstv.csv ships the schema only, see README).
+cribstv: setup
+	$(BIN)/kbr curate all manifests/cribstv.csv --root $(ROOT) --jobs $(JOBS)
+
 bench: setup
 	$(BIN)/python bench/extract.py
+	$(BIN)/python bench/scenes.py
 
 lint: setup
 	$(BIN)/ruff check .

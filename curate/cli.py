@@ -173,12 +173,12 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
     cfg = _config(manifest, opts)
     cfg.data_dir.mkdir(parents=True, exist_ok=True)
     try:
-        videos, frames = run(rows, cfg, stages)
+        videos, frames, scenes = run(rows, cfg, stages)
     except ManifestError as e:  # the rejects file
         for line in e.problems:
             typer.echo(f"error: {line}", err=True)
         raise typer.Exit(2) from None
-    s = stats(videos, frames, float(cfg.fps))
+    s = stats(videos, frames, float(cfg.fps), scenes)
     write_report(s, cfg.data_dir)
     print_summary(s, cfg.dataset, console)
     raise typer.Exit(0 if s["videos"]["ok"] == s["videos"]["total"] else 1)

@@ -106,7 +106,7 @@ def parse_row(raw: dict[str, str], line: int, base: Path) -> tuple[ManifestRow |
         return None, errors
     file = None
     if path:
-        file = Path(path) if Path(path).is_absolute() else base / path
+        file = Path(path) if Path(path).is_absolute() else (base / path).absolute()
     row = ManifestRow(vid, get["category"], get["subcategory"], url, file, get["seq"] or None,
                       trims["trim_start_s"], trims["trim_end_s"], line)
     return row, []

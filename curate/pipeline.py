@@ -170,7 +170,11 @@ def scenes_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
         rec = read_json(cfg.videos_dir / f"{row.video_id}.json") or {}
         if rec.get("status") == OK:
             tasks.append(cfg.shot_task(row, rec))
-    return run_pool(detect_video, tasks, cfg.jobs, "shots")
+    results = run_pool(detect_video, tasks, cfg.jobs, "shots")
+    for res in results:
+        if res["status"] == "corrupt":
+            invalidate(cfg.videos_dir, res["video_id"], res["status"], res["error"])
+    return results
 
 
 def frames_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
@@ -254,7 +258,7 @@ def _scene_rows(p: Plan, part: pa.Table | None, cfg: CurateConfig) -> list[dict]
              "sharpness": float(np.median(s["sharpness"])) if s["sharpness"] else None} for s in p.shots]
 
 
-def index_stage(rows: list[ManifestRow], cfg: CurateConfig) -> tuple[pa.Table, pa.Table]:
+def index_stage(rows: list[ManifestRow], cfg: CurateConfig) -> tuple[pa.Table, pa.Table, pa.Table | None]:
     """Gather every row's committed records into ``index/{videos,frames}.parquet`` (+ ``scenes`` for CribsTV)."""
     vrows, parts, scenes = [], [], []
     for p in plans(rows, cfg):
@@ -274,10 +278,12 @@ def index_stage(rows: list[ManifestRow], cfg: CurateConfig) -> tuple[pa.Table, p
     out = index_dir(cfg.root, cfg.dataset)
     write_table(videos, out / "videos.parquet")
     write_table(frames, out / "frames.parquet")
+    scene_table = None
     if cfg.kind == "cribstv":
-        write_table(pa.Table.from_pylist(scenes, schema=SCENES), out / "scenes.parquet")
+        scene_table = pa.Table.from_pylist(scenes, schema=SCENES)
+        write_table(scene_table, out / "scenes.parquet")
     atomic_write_json(out / "config.json", config_dict(cfg))
-    return videos, frames
+    return videos, frames, scene_table
 
 
 def config_dict(cfg: CurateConfig) -> dict:
@@ -287,7 +293,8 @@ def config_dict(cfg: CurateConfig) -> dict:
     return json.loads(json.dumps(d, default=str))
 
 
-def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str]) -> tuple[pa.Table, pa.Table]:
+def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str]) -> tuple[pa.Table, pa.Table,
+                                                                                  pa.Table | None]:
     """Run the named stages in pipeline order, then always rebuild the index (it is cheap)."""
     stages = set(stages)
     for folder in (cfg.videos_dir, index_dir(cfg.root, cfg.dataset), cfg.data_dir / "report"):

@@ -13,20 +13,26 @@ from curate.index import SPLITS
 from curate.util import atomic_write_json
 
 
-def stats(videos: pa.Table, frames: pa.Table, fps: float) -> dict:
-    """Counts by status class, frames by category and split, hours of source video and of kept frames."""
+def stats(videos: pa.Table, frames: pa.Table, fps: float, scenes: pa.Table | None = None) -> dict:
+    """Counts by status class, frames by category and split, hours of source video and of kept frames,
+    and for CribsTV the shots kept and rejected by reason."""
     status = Counter(videos.column("status").to_pylist())
     per_cat: dict[str, dict[str, int]] = {}
     for cat, split in zip(frames.column("category").to_pylist(), frames.column("split").to_pylist()):
         per_cat.setdefault(cat, dict.fromkeys(SPLITS, 0))[split] += 1
     ok = [d for d, s in zip(videos.column("duration_s").to_pylist(), videos.column("status").to_pylist())
           if s == "ok" and d is not None]
-    return {
+    out = {
         "videos": {"total": videos.num_rows, "ok": status.get("ok", 0),
                    "failed": {k: v for k, v in sorted(status.items()) if k != "ok"}},
         "frames": {"total": frames.num_rows, "by_category": dict(sorted(per_cat.items()))},
         "hours": {"source_ok": round(sum(ok) / 3600, 4), "kept": round(frames.num_rows / fps / 3600, 4)},
     }
+    if scenes is not None:
+        reasons = Counter(r for r in scenes.column("reject_reason").to_pylist() if r)
+        out["shots"] = {"total": scenes.num_rows, "kept": sum(scenes.column("keep").to_pylist()),
+                        "rejected": dict(sorted(reasons.items()))}
+    return out
 
 
 def write_report(s: dict, data_dir: Path) -> Path:
@@ -37,16 +43,21 @@ def write_report(s: dict, data_dir: Path) -> Path:
 
 def print_summary(s: dict, dataset: str, console: Console) -> None:
     v = s["videos"]
-    t = Table(title=f"{dataset}: {v['ok']}/{v['total']} videos ok, {s['frames']['total']} frames, "
-                    f"{s['hours']['source_ok']:.2f} h of source, {s['hours']['kept']:.2f} h kept")
+    console.print(f"[bold]{dataset}[/]: {v['ok']}/{v['total']} videos ok, {s['frames']['total']} frames, "
+                  f"{s['hours']['source_ok']:.2f} h of source video, {s['hours']['kept']:.2f} h kept")
+    if "shots" in s:
+        sh = s["shots"]
+        console.print(f"shots: {sh['kept']}/{sh['total']} kept; rejected: "
+                      + (", ".join(f"{k} {n}" for k, n in sh["rejected"].items()) or "none"))
+    t = Table()
     t.add_column("videos")
     t.add_column("count", justify="right")
     t.add_row("ok", str(v["ok"]))
     for k, n in v["failed"].items():
         t.add_row(f"[red]{k}", str(n))
     console.print(t)
-    f = Table(title="frames by category and split")
-    f.add_column("category")
+    f = Table()
+    f.add_column("frames by category")
     for split in SPLITS:
         f.add_column(split, justify="right")
     for cat, counts in s["frames"]["by_category"].items():

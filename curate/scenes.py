@@ -194,7 +194,7 @@ def detect_video(task: ShotTask) -> dict:
 
     key = task.params.key()
     done = read_json(task.out)
-    if done and done.get("key") == key:
+    if done and done.get("key") == key and done["status"] != "shot_error":  # unexplained errors are retried
         return {"video_id": task.video_id, "status": done["status"], "error": done["error"], "cached": True}
     result = {"video_id": task.video_id, "status": "ok", "error": None, "key": key, "params": asdict(task.params)}
     try:
@@ -208,8 +208,8 @@ def detect_video(task: ShotTask) -> dict:
             for i, ((s, e), m) in enumerate(zip(bounds, per))]
     except (VideoError, ValueError) as e:
         result.update(status="corrupt", error=str(e), shots=[])
-    except Exception as e:  # scenedetect/OpenCV failures on a bad file are still this video's problem
-        result.update(status="corrupt", error=f"{type(e).__name__}: {e}", shots=[])
+    except Exception as e:  # scenedetect/OpenCV/OS failures: this video's problem, but maybe not for ever
+        result.update(status="shot_error", error=f"{type(e).__name__}: {e}"[:500], shots=[])
     atomic_write_json(task.out, result)
     return {"video_id": task.video_id, "status": result["status"], "error": result["error"], "cached": False}
 

@@ -11,7 +11,7 @@ OK = "ok"
 PERMANENT = frozenset({"unavailable", "private", "removed", "not_found", "format_missing", "age_restricted",
                        "geo_blocked", "too_short", "no_shots", "live"})
 TRANSIENT = frozenset({"rate_limited", "bot_check", "http_error", "timeout", "corrupt", "download_error",
-                       "missing_file", "io_error"})
+                       "missing_file", "io_error", "shot_error", "not_detected", "not_extracted", "stale"})
 LONG_BACKOFF = frozenset({"rate_limited", "bot_check"})
 
 # First match wins: the specific YouTube phrasings before the generic HTTP ones.

@@ -200,7 +200,8 @@ def render_tour(path: str | Path, shots: list[Shot], *, fps: int = 30, size: tup
 
 
 def write_demo(out: Path) -> Path:
-    """The bundled demo: three short clips (25, 30 and 29.97 FPS) and a manifest that points at them."""
+    """The bundled demo: three short clips (25, 30, 29.97 FPS) with ``demo.csv``, and one edited tour with
+    ``cribstv_demo.csv`` (its shots: pan, static, pan, zoom, blur, a 0.7 s pan, pan, pan)."""
     out.mkdir(parents=True, exist_ok=True)
     clips = [
         ("demo_hike01", 25, "natural", "forest"),
@@ -215,11 +216,21 @@ def write_demo(out: Path) -> Path:
         rows.append({"video_id": video_id, "path": file.name, "category": category, "subcategory": sub,
                      "trim_start_s": 5, "trim_end_s": 5})
     manifest = out / "demo.csv"
-    with open(manifest, "w", newline="") as f:
+    _write_csv(manifest, rows)
+    tour = out / "demo_tour01.mp4"
+    if not tour.exists():
+        render_tour(tour, [Shot("pan", 120), Shot("static", 90), Shot("pan", 150), Shot("zoom", 90),
+                           Shot("blur", 90), Shot("pan", 20), Shot("pan", 150), Shot("pan", 120)], seed=7)
+    _write_csv(out / "cribstv_demo.csv", [{"video_id": "demo_tour01", "path": tour.name, "category": "indoor",
+                                           "subcategory": "house"}])
+    return manifest
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    return manifest
 
 
 def main() -> None:
