@@ -92,3 +92,21 @@ def test_bad_trim_and_every_problem_reported_at_once(tmp_path):
 def test_unreadable_manifest(tmp_path):
     with pytest.raises(ManifestError, match="cannot read manifest"):
         read_manifest(tmp_path / "nope.csv")
+
+
+def test_relative_manifest_gives_absolute_local_paths(tmp_path, monkeypatch):
+    (tmp_path / "m").mkdir()
+    write_manifest(tmp_path / "m" / "x.csv", [{"video_id": "a", "path": "clip.mp4", "category": "natural"}])
+    monkeypatch.chdir(tmp_path)
+    (row,) = read_manifest(Path("m/x.csv"))
+    assert row.path == tmp_path / "m" / "clip.mp4" and row.path.is_absolute()
+
+
+def test_comment_lines_keep_file_line_numbers(tmp_path):
+    p = tmp_path / "c.csv"
+    p.write_text("# a comment\nvideo_id,url,category\n# template: x,https://e.com/x,natural\nbad id,https://e.com/b,n\n")
+    with pytest.raises(ManifestError, match=r"c.csv:4: video_id 'bad id'"):
+        read_manifest(p)
+    p.write_text("# only comments\nvideo_id,url,category\n")
+    with pytest.raises(ManifestError, match="has no rows"):
+        read_manifest(p)
