@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 JOBS   ?= 2
 ROOT   ?= data
 
-.PHONY: setup demo test dataset cribstv bench lint clean-demo
+.PHONY: setup demo test dataset cribstv eval bench lint clean-demo
 
 setup: $(VENV)/.installed
 
@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(BIN)/pip install --upgrade --quiet pip
 	$(BIN)/pip install --quiet -c constraints.txt -e ".[all,dev]"
 	$(BIN)/pip install --quiet --no-deps -c constraints.txt "scenedetect>=0.7,<0.8"
-	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, torch, torchvision, timm, kornia; \
+	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, torch, torchvision, timm, kornia, scipy, h5py; \
 		print('kbr: environment ok, OpenCV', cv2.__version__, 'PySceneDetect', scenedetect.__version__)"
 	touch $@
 
@@ -23,6 +23,7 @@ demo: setup
 	$(BIN)/python -m tests.synth demo demo/videos
 	$(BIN)/kbr curate all demo/videos/demo.csv --root demo/data --jobs $(JOBS) --split-gap 10
 	$(BIN)/kbr curate all demo/videos/cribstv_demo.csv --root demo/data --jobs $(JOBS)
+	$(BIN)/python -m eval.demo demo/eval --index demo/data/demo/index/frames.parquet
 
 test: setup
 	$(BIN)/ruff check .
@@ -36,9 +37,19 @@ dataset: setup
 cribstv: setup
 	$(BIN)/kbr curate all manifests/cribstv.csv --root $(ROOT) --jobs $(JOBS)
 
+# Zero-shot suite: every targets NPZ converted into $(EVAL)/targets -> predict -> score -> table over all models.
+MODEL ?= kbr
+CKPT  ?= runs/$(MODEL)/best.pt
+EVAL  ?= $(ROOT)/eval
+REF   ?= $(MODEL)
+eval: setup
+	$(BIN)/kbr eval suite $(CKPT) $(EVAL)/targets --out $(EVAL)/results/$(MODEL)
+	$(BIN)/kbr eval table $(EVAL)/results/* --ref $(REF) --out $(EVAL)/tables
+
 bench: setup
 	$(BIN)/python bench/extract.py
 	$(BIN)/python bench/scenes.py
+	$(BIN)/python bench/eval_score.py
 
 lint: setup
 	$(BIN)/ruff check .

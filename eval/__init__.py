@@ -1,1 +1,14 @@
-"""kbr.eval: see ../README.md; this package is filled in by its own issue."""
+"""kbr.eval: zero-shot evaluation of monocular depth models.
+
+Modules (each keeps its heavy imports inside its functions, so ``import eval.metrics`` needs numpy only):
+
+- ``eval.targets``: the targets NPZ contract (``depth``, ``K``, optional ``edge``/``images``/``shape``), I/O.
+- ``eval.geometry``: intrinsics helpers, back-projection, evaluation crops.
+- ``eval.align``: least-squares (disparity space) and median alignment.
+- ``eval.metrics``: image-based and point-cloud metrics (scipy KD-tree).
+- ``eval.score``: resize -> mask -> align -> clip -> metrics, per image and averaged.
+- ``eval.predict``: model loaders (a registry; TorchScript today) and prediction export.
+- ``eval.table``: multi-model tables (Markdown, LaTeX, CSV, bar plot).
+- ``eval.datasets``: converters from each benchmark's official layout to a targets NPZ.
+- ``eval.demo``: a self-contained demo with exact synthetic depth.
+"""

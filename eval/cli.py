@@ -1,0 +1,265 @@
+"""``kbr eval``: convert benchmarks, export predictions, score them, and build tables.
+
+Exit status: 0 on success, 2 on invalid input (a bad option, a missing or malformed file).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(help="Score depth models zero-shot: convert -> predict -> score -> table.", no_args_is_help=True,
+                  add_completion=False)
+
+Out = Annotated[Path, typer.Option("--out", "-o", help="output file")]
+Size = Annotated[str | None, typer.Option("--size", help="network input HxW (default: the dataset's KBR size, "
+                                          "else 640 wide keeping the aspect ratio)")]
+
+
+def _fail(msg: str) -> typer.Exit:
+    typer.echo(f"error: {msg}", err=True)
+    return typer.Exit(2)
+
+
+def _parse_size(size: str | None) -> tuple[int, int] | None:
+    if size is None:
+        return None
+    try:
+        h, w = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise _fail(f"--size {size!r}: expected HxW, e.g. 192x640") from None
+    if h <= 0 or w <= 0:
+        raise _fail(f"--size {size!r}: must be positive")
+    return h, w
+
+
+def _progress(total: int, desc: str):
+    import sys
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    p = Progress(TextColumn(desc), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True,
+                 console=Console(stderr=True), disable=not sys.stderr.isatty())
+    task = p.add_task(desc, total=total)
+    return p, lambda n: p.update(task, completed=n)
+
+
+def _inputs(input_: Path):
+    """(sources, names, targets or None) for a folder of images or a targets NPZ."""
+    from eval.predict import list_images
+    from eval.targets import load_targets
+
+    if input_.is_dir():
+        files = list_images(input_)
+        return files, [p.stem for p in files], None
+    if input_.suffix == ".npz":
+        t = load_targets(input_)
+        if t.images is None:
+            raise ValueError(f"{input_}: this targets NPZ holds no 'images' to predict on")
+        return t.images, [f"{i:05d}" for i in range(len(t.images))], t
+    raise ValueError(f"{input_}: INPUT must be a folder of images or a targets .npz")
+
+
+def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | None = None, viz: Path | None = None,
+                batch_size: int = 8, device: str = "cpu") -> Path:
+    """Library form of ``kbr eval predict``; returns the predictions path."""
+    from eval.predict import load_model, predict, read_image, save_preds, write_viz
+    from eval.targets import default_size
+
+    sources, names, targets = _inputs(input_)
+    if size is None:
+        spec = targets.spec if targets is not None else None
+        size = spec.size if spec else default_size(*read_image(sources[0]).shape[:2])
+    model = load_model(ckpt, device)
+    bar, update = _progress(len(sources), "predict")
+    with bar:
+        pred = predict(model, sources, size, batch_size=batch_size, device=device, progress=update)
+    save_preds(out, pred, size=size)
+    if viz is not None:
+        write_viz(viz, sources, pred, names)
+    return out
+
+
+@app.command("predict")
+def predict_cmd(
+    ckpt: Annotated[Path, typer.Argument(help="model: a TorchScript file mapping (B,3,H,W) images in [0,1] to "
+                                         "(B,1,H,W) or (B,H,W) disparity. Loaders live in a registry "
+                                         "(eval.predict.register_loader); train's last.pt/best.pt plug in there.")],
+    input_: Annotated[Path, typer.Argument(metavar="INPUT", help="folder of images (sorted by name) or a targets "
+                                           "NPZ holding 'images'")],
+    out: Out = Path("preds.npz"),
+    size: Size = None,
+    viz: Annotated[Path | None, typer.Option("--viz", help="write input | colourised depth PNGs here")] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 8,
+    device: Annotated[str, typer.Option("--device", help="torch device")] = "cpu",
+) -> None:
+    """Export predictions: writes OUT with 'pred' (N, h, w) scaled disparity."""
+    try:
+        run_predict(ckpt, input_, out, _parse_size(size), viz, batch_size, device)
+    except (FileNotFoundError, ValueError) as e:
+        raise _fail(str(e)) from None
+    typer.echo(f"{out}: predictions written" + (f"; visualisations in {viz}" if viz else ""))
+
+
+def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = "lsqr", min_depth: float = 1e-3,
+              max_depth: float | None = None, crop: str = "auto", cloud: bool | None = None, cloud_stride: int = 1,
+              model: str | None = None, jobs: int = 1) -> dict:
+    """Library form of ``kbr eval score``; returns the result dict (also written to ``out``)."""
+    from eval.align import parse_align
+    from eval.predict import load_preds
+    from eval.score import ScoreConfig, score
+    from eval.targets import load_targets
+
+    t = load_targets(targets)
+    p = load_preds(preds)
+    spec = t.spec
+    if crop == "auto":
+        crop = spec.crop if spec else "none"
+    if max_depth is None and spec:
+        max_depth = spec.max_depth
+    if cloud is None:
+        cloud = t.cloud if t.cloud is not None else True
+    a = parse_align(align)
+    cfg = ScoreConfig(align=a if isinstance(a, str) else float(a), min_depth=min_depth, max_depth=max_depth,
+                      crop=crop, cloud=cloud, cloud_stride=cloud_stride)
+    bar, update = _progress(len(t), "score")
+    with bar:
+        result = score(p, t, cfg, progress=lambda i: update(i + 1), jobs=jobs)
+    result = {"dataset": t.dataset or Path(targets).stem, "model": model, "preds": str(preds),
+              "targets": str(targets), **{k: v for k, v in result.items() if k != "dataset"}}
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(out)
+    return result
+
+
+def _summary(result: dict) -> str:
+    keys = [k for k in ("abs_rel", "rmse", "delta_1.25", "f_score_10", "chamfer") if k in result["metrics"]]
+    body = "  ".join(f"{k}={result['metrics'][k]:.3f}" for k in keys)
+    return (f"{result['dataset']} [{result['align']}] {result['n_scored']}/{result['n_images']} images "
+            f"in {result['seconds']:.1f} s: {body}")
+
+
+@app.command("score")
+def score_cmd(
+    preds: Annotated[Path, typer.Argument(help="predictions NPZ ('pred' (N, h, w) scaled disparity)")],
+    targets: Annotated[Path, typer.Argument(help="targets NPZ ('depth', 'K', ...)")],
+    out: Out = Path("metrics.json"),
+    align: Annotated[str, typer.Option("--align", help="lsqr | median | none | <fixed scale>")] = "lsqr",
+    min_depth: Annotated[float, typer.Option("--min-depth", min=0)] = 1e-3,
+    max_depth: Annotated[float | None, typer.Option("--max-depth", help="default: the dataset's (KBR) value")] = None,
+    crop: Annotated[str, typer.Option("--crop", help="auto (the dataset's) | eigen | nyud | none")] = "auto",
+    cloud: Annotated[bool | None, typer.Option("--cloud/--no-cloud", help="point-cloud metrics (default: what "
+                                               "the targets say)")] = None,
+    cloud_stride: Annotated[int, typer.Option("--cloud-stride", min=1, help="query every n-th point")] = 1,
+    model: Annotated[str | None, typer.Option("--model", help="model name stored in the JSON")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="worker processes")] = 1,
+) -> None:
+    """Score predictions: resize -> mask (min, max) -> align -> clip -> metrics per image -> mean."""
+    from eval.score import EvalWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", EvalWarning)
+        try:
+            result = run_score(preds, targets, out, align, min_depth, max_depth, crop, cloud, cloud_stride, model,
+                               jobs)
+        except (FileNotFoundError, ValueError) as e:
+            raise _fail(str(e)) from None
+    for w in caught:
+        typer.echo(f"warning: {w.message}", err=True)
+    typer.echo(_summary(result))
+    typer.echo(f"{out}: metrics written")
+
+
+@app.command("table")
+def table_cmd(
+    results: Annotated[list[str], typer.Argument(metavar="RESULTS_DIR...", help="one folder per model (seeds below "
+                                                 "it); NAME=DIR renames")],
+    ref: Annotated[str, typer.Option("--ref", help="reference model for the relative improvement")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for table.{md,tex,csv,png}")] = Path("tables"),
+    align: Annotated[str, typer.Option("--align", help="use metrics files scored with this alignment")] = "lsqr",
+) -> None:
+    """Build the KBR-style table: AbsRel and F-Score (or delta<1.25) per dataset, mean rank, improvement."""
+    from eval.align import parse_align
+    from eval.table import build_table, load_results, parse_source, write_table
+
+    try:
+        a = parse_align(align)
+        records = load_results(results, a if isinstance(a, str) else float(a))
+        table = build_table(records, ref, [parse_source(s)[0] for s in results], align=str(align))
+    except (FileNotFoundError, ValueError) as e:
+        raise _fail(str(e)) from None
+    paths = write_table(table, out)
+    typer.echo(paths["md"].read_text())
+    typer.echo("written: " + ", ".join(str(p) for p in paths.values()))
+
+
+@app.command("convert")
+def convert_cmd(
+    dataset: Annotated[str, typer.Argument(help="kitti_eigen_benchmark | syns_patches | ddad | diode_indoors | "
+                                           "diode_outdoor | sintel | nyud | tum | mannequin")],
+    src: Annotated[Path, typer.Argument(help="the dataset's root, as unpacked from its official archives")],
+    out: Out = Path("targets.npz"),
+    split: Annotated[Path | None, typer.Option("--split", help="split file (dataset-specific; see the docs)")] = None,
+    limit: Annotated[int | None, typer.Option("--limit", min=0, help="first N items (0 = all)")] = None,
+    images: Annotated[Path | None, typer.Option("--images", help="separate image root (Sintel)")] = None,
+    opt: Annotated[list[str] | None, typer.Option("--opt", help="converter option KEY=VALUE, e.g. pass=clean, "
+                                                  "mode=val, camera=CAMERA_01, depth_root=DIR")] = None,
+) -> None:
+    """Convert an official dataset layout into a targets NPZ."""
+    from eval.datasets import MissingDataset, convert
+
+    options = {}
+    for item in opt or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise _fail(f"--opt {item!r}: expected KEY=VALUE")
+        options[key] = int(value) if value.lstrip("-").isdigit() else value
+    if split is not None:
+        options["split"] = split
+    if limit is not None:
+        options["limit"] = limit
+    if images is not None:
+        options["images"] = str(images)
+    try:
+        n = convert(dataset, src, out, **options)
+    except MissingDataset as e:
+        typer.echo(f"skipped {dataset}: {e}", err=True)
+        raise typer.Exit(2) from None
+    except (TypeError, ValueError) as e:
+        raise _fail(f"{dataset}: {e}") from None
+    typer.echo(f"{out}: {n} {dataset} items")
+
+
+@app.command("suite")
+def suite_cmd(
+    ckpt: Annotated[Path, typer.Argument(help="model (see 'predict')")],
+    targets_dir: Annotated[Path, typer.Argument(help="folder of converted targets NPZs (<dataset>.npz)")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="results folder for this model")] = Path("results/model"),
+    align: Annotated[str, typer.Option("--align")] = "lsqr",
+    device: Annotated[str, typer.Option("--device")] = "cpu",
+) -> None:
+    """predict -> score for every targets NPZ in TARGETS_DIR into OUT/<dataset>.json (tables: `kbr eval table`)."""
+    from eval.score import EvalWarning
+
+    found = sorted(p for p in targets_dir.glob("*.npz")) if targets_dir.is_dir() else []
+    if not found:
+        raise _fail(f"{targets_dir}: no targets NPZs (convert some with 'kbr eval convert')")
+    for t in found:
+        try:
+            preds = run_predict(ckpt, t, out / "preds" / t.name, device=device)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", EvalWarning)
+                result = run_score(preds, t, out / f"{t.stem}.json", align=align, model=out.name)
+        except (FileNotFoundError, ValueError) as e:
+            typer.echo(f"skipped {t.name}: {e}", err=True)
+            continue
+        typer.echo(_summary(result))

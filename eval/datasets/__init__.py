@@ -1,0 +1,79 @@
+"""Converters from each benchmark's official on-disk layout to a targets NPZ (see ``eval.targets``).
+
+Each converter is ``convert(src, out, split=None, limit=None, **options) -> int`` (items written) and raises
+``MissingDataset`` (a ``FileNotFoundError``) naming what it looked for when the layout is not there; nothing
+is checked at import time.
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import numpy as np
+
+# name -> module defining ``convert`` (imported on use)
+CONVERTERS = {
+    "kitti_eigen_benchmark": "eval.datasets.kitti",
+    "syns_patches": "eval.datasets.syns",
+    "ddad": "eval.datasets.ddad",
+    "diode_indoors": "eval.datasets.diode",
+    "diode_outdoor": "eval.datasets.diode",
+    "sintel": "eval.datasets.sintel",
+    "nyud": "eval.datasets.nyud",
+    "tum": "eval.datasets.tum",
+    "mannequin": "eval.datasets.mannequin",
+}
+
+
+class MissingDataset(FileNotFoundError):
+    """The dataset's official layout was not found under the given source."""
+
+
+def require(path: Path, what: str) -> Path:
+    """Return ``path`` if it exists, else raise ``MissingDataset`` naming ``what`` and the path."""
+    if not Path(path).exists():
+        raise MissingDataset(f"{what} not found: {path}")
+    return Path(path)
+
+
+def convert(name: str, src: Path, out: Path, **options) -> int:
+    """Convert dataset ``name`` from ``src`` into the targets NPZ ``out``.
+
+    Raises:
+        ValueError: unknown dataset name.
+        MissingDataset: the official layout is not under ``src``.
+    """
+    if name not in CONVERTERS:
+        raise ValueError(f"unknown dataset {name!r}: choose one of {', '.join(CONVERTERS)}")
+    module = importlib.import_module(CONVERTERS[name])
+    src = require(Path(src), f"{name} source")
+    if name.startswith("diode_"):
+        options.setdefault("scene", name.removeprefix("diode_"))
+    return module.convert(src, Path(out), **options)
+
+
+def read_png_depth(path: Path, scale: float) -> np.ndarray:
+    """A 16-bit PNG depth map divided by ``scale`` (KITTI: 256, TUM: 5000); 0 stays invalid."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        raw = np.asarray(im)
+    if raw.dtype not in (np.uint16, np.int32, np.uint8, np.int16):
+        raise ValueError(f"{path}: expected an integer depth PNG, got {raw.dtype}")
+    return raw.astype(np.float32) / scale
+
+
+def read_lines(path: Path) -> list[list[str]]:
+    """Whitespace-split non-empty, non-comment lines of a text file."""
+    out = []
+    for line in Path(path).read_text(encoding="latin-1").splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            out.append(line.split())
+    return out
+
+
+def apply_limit(items: list, limit: int | None) -> list:
+    """The first ``limit`` items (all when ``limit`` is None or 0)."""
+    return items[:limit] if limit else items

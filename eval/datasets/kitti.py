@@ -1,0 +1,85 @@
+"""KITTI Eigen-Benchmark: the Eigen test frames that have the improved (corrected) ground truth.
+
+Official layout (KITTI raw + the depth-prediction benchmark's ``data_depth_annotated.zip``)::
+
+    SRC/2011_09_26/calib_cam_to_cam.txt                                  # P_rect_02, P_rect_03
+    SRC/2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000069.png
+    DEPTH/{train,val}/2011_09_26_drive_0002_sync/proj_depth/groundtruth/image_02/0000000069.png
+
+``DEPTH`` defaults to ``SRC`` (also tried: ``SRC/data_depth_annotated``, ``SRC/depth_benchmark``, and the
+drive folder directly). Ground-truth PNGs are uint16, depth = value / 256, 0 = no LiDAR point.
+The split file (monodepth2's ``splits/eigen_benchmark/test_files.txt``, 652 lines) reads::
+
+    2011_09_26/2011_09_26_drive_0002_sync 0000000069 l
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from eval.datasets import MissingDataset, apply_limit, read_lines, read_png_depth, require
+from eval.geometry import intrinsics
+from eval.targets import save_targets
+
+CAMS = {"l": "image_02", "r": "image_03", "2": "image_02", "3": "image_03"}
+
+
+def read_calib(path: Path) -> dict[str, np.ndarray]:
+    """Parse a KITTI ``calib_cam_to_cam.txt`` (``KEY: v1 v2 ...``) into float arrays (non-numeric keys skipped)."""
+    out = {}
+    for line in Path(path).read_text().splitlines():
+        key, _, vals = line.partition(":")
+        try:
+            out[key.strip()] = np.array(vals.split(), dtype=np.float64)
+        except ValueError:
+            continue
+    return out
+
+
+def find_depth(depth_roots: list[Path], drive: str, cam: str, frame: str) -> Path | None:
+    rel = Path(drive) / "proj_depth" / "groundtruth" / cam / f"{frame}.png"
+    for root in depth_roots:
+        for sub in ("", "train", "val"):
+            p = root / sub / rel
+            if p.is_file():
+                return p
+    return None
+
+
+def convert(src: Path, out: Path, split: Path | None = None, limit: int | None = None,
+            depth_root: str | None = None) -> int:
+    split = Path(split) if split else src / "splits" / "eigen_benchmark" / "test_files.txt"
+    if not split.is_file():
+        raise MissingDataset(f"KITTI Eigen-Benchmark split file not found: {split} (pass --split test_files.txt)")
+    roots = [Path(depth_root)] if depth_root else []
+    roots += [src, src / "data_depth_annotated", src / "depth_benchmark"]
+    depths, Ks, images = [], [], []
+    calibs: dict[str, dict] = {}
+    for row in apply_limit(read_lines(split), limit):
+        if len(row) < 2:
+            raise ValueError(f"{split}: bad line {' '.join(row)!r} (expected 'DATE/DRIVE FRAME [l|r]')")
+        seq, frame = row[0], f"{int(row[1]):010d}"
+        cam = CAMS.get(row[2] if len(row) > 2 else "l")
+        if cam is None:
+            raise ValueError(f"{split}: bad camera {row[2]!r} in line {' '.join(row)!r}")
+        date, drive = Path(seq).parent.name, Path(seq).name
+        if date not in calibs:
+            calibs[date] = read_calib(require(src / date / "calib_cam_to_cam.txt", "KITTI calibration"))
+        image = require(src / seq / cam / "data" / f"{frame}.png", "KITTI image")
+        gt = find_depth(roots, drive, cam, frame) or find_depth(roots, seq, cam, frame)
+        if gt is None:
+            raise MissingDataset(f"KITTI ground truth for {seq} {frame} ({cam}) not found under "
+                                 f"{', '.join(map(str, roots))} (unpack data_depth_annotated.zip)")
+        P = calibs[date].get(f"P_rect_{cam[-2:]}")
+        if P is None or P.size != 12:
+            raise ValueError(f"{src / date / 'calib_cam_to_cam.txt'}: no P_rect_{cam[-2:]}")
+        P = P.reshape(3, 4)
+        depths.append(read_png_depth(gt, 256.0))
+        Ks.append(intrinsics(P[0, 0], P[1, 1], P[0, 2], P[1, 2]))
+        images.append(image)
+    if not depths:
+        raise MissingDataset(f"{split}: empty split")
+    save_targets(out, depths, np.stack(Ks), images=images, dataset="kitti_eigen_benchmark")
+    return len(depths)

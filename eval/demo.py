@@ -1,0 +1,187 @@
+"""A self-contained evaluation demo with exact ground truth: ``python -m eval.demo OUT [--index FRAMES]``.
+
+It renders frames of a textured scene made of planes (a ground plane, a back wall and a fronto-parallel
+board) seen by a pinhole camera with known K, so every pixel's depth is exact. Then:
+
+1. writes the images and a targets NPZ (``OUT/targets/demo.npz``);
+2. predicts with a tiny TorchScript model (``row_prior``: disparity grows linearly below the horizon, the
+   classic ground-plane prior) through ``kbr eval predict``'s code path, with visualisations;
+3. adds a fixed synthetic prediction (``noisy_depth``: the true disparity times a smooth error field, two
+   seeds) to show seeds -> mean +- std;
+4. scores both (least squares) and writes the table (``OUT/tables/table.{md,tex,csv,png}``).
+
+``--index`` (a curated ``frames.parquet``) also runs the TorchScript model on the held-out (``split == val``)
+frames and writes their visualisations: those clips have no depth, so they are shown, not scored.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from eval.geometry import intrinsics
+
+HORIZON = 0.45  # horizon row as a fraction of the height
+CAM_HEIGHT_M = 1.5
+
+
+def render_scene(n: int = 6, hw: tuple[int, int] = (96, 320), seed: int = 0) -> tuple[np.ndarray, np.ndarray,
+                                                                                       np.ndarray]:
+    """Render ``n`` frames of the plane scene, the camera sliding sideways.
+
+    Args:
+        n: number of frames.
+        hw: (H, W) image size.
+        seed: varies the wall/board distances and the texture phase.
+
+    Returns:
+        (images (N, H, W, 3) uint8, depth (N, H, W) float32 metres (all valid), K (N, 4, 4)).
+    """
+    rng = np.random.default_rng(seed)
+    h, w = hw
+    f = 0.8 * w
+    K = intrinsics(f, f, (w - 1) / 2, HORIZON * h)
+    v, u = np.indices((h, w), dtype=np.float64)
+    rx, ry = (u - K[0, 2]) / f, (v - K[1, 2]) / f  # ray directions with z = 1
+    images, depths = [], []
+    for i in range(n):
+        wall_z = rng.uniform(12.0, 30.0)
+        board_z, board_x = rng.uniform(3.0, 8.0), rng.uniform(-1.5, 1.5)
+        cam_x = 0.4 * i
+        z = np.full((h, w), wall_z)
+        ground = ry > 1e-6
+        z = np.where(ground, np.minimum(z, CAM_HEIGHT_M / np.where(ground, ry, 1.0)), z)
+        bx, by = rx * board_z + cam_x, ry * board_z
+        board = (np.abs(bx - board_x) < 1.0) & (by > -1.2) & (by < CAM_HEIGHT_M) & (board_z < z)
+        z = np.where(board, board_z, z)
+        X, Y = rx * z + cam_x, ry * z
+        on_ground = np.isclose(Y, CAM_HEIGHT_M) & ~board
+        a = np.where(on_ground, X, X) * 2.0
+        b = np.where(on_ground, z, Y) * 2.0
+        checker = ((np.floor(a) + np.floor(b)) % 2).astype(np.float64)
+        base = np.where(board[..., None], [200, 80, 60], np.where(on_ground[..., None], [90, 140, 70], [120, 130, 190]))
+        shade = 0.55 + 0.45 * checker[..., None]
+        fog = np.exp(-z / 60.0)[..., None]
+        img = base * shade * fog + 200 * (1 - fog)
+        images.append(np.clip(img, 0, 255).astype(np.uint8))
+        depths.append(z.astype(np.float32))
+    return np.stack(images), np.stack(depths), np.stack([K] * n)
+
+
+def build_row_prior(path: Path, horizon: float = HORIZON) -> Path:
+    """Script and save the ``row_prior`` model: (B, 3, H, W) in [0, 1] -> (B, 1, H, W) disparity."""
+    import torch
+
+    class RowPrior(torch.nn.Module):
+        def __init__(self, horizon: float):
+            super().__init__()
+            self.horizon = horizon
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            b, _, h, w = x.shape
+            rows = torch.linspace(0.0, 1.0, h, device=x.device, dtype=x.dtype)
+            disp = torch.clamp(rows - self.horizon, min=0.0) + 0.02
+            return disp.view(1, 1, h, 1).expand(b, 1, h, w).contiguous()
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    import warnings
+
+    with warnings.catch_warnings():  # TorchScript is deprecated in recent torch, still the portable format
+        warnings.simplefilter("ignore", FutureWarning)
+        torch.jit.save(torch.jit.script(RowPrior(horizon)), str(path))
+    return path
+
+
+def noisy_prediction(depth: np.ndarray, seed: int, amplitude: float = 0.15) -> np.ndarray:
+    """A fixed synthetic prediction: ``(1 / depth) * (1 + smooth error)``, scaled by an arbitrary factor.
+
+    Args:
+        depth: (N, H, W) true depth.
+        seed: error-field seed.
+        amplitude: error magnitude.
+
+    Returns:
+        (N, H, W) float32 scaled disparity.
+    """
+    rng = np.random.default_rng(seed)
+    n, h, w = depth.shape
+    v, u = np.indices((h, w), dtype=np.float64)
+    out = np.empty_like(depth)
+    for i in range(n):
+        fu, fv, ph = rng.uniform(1, 3), rng.uniform(1, 3), rng.uniform(0, 2 * np.pi, 2)
+        err = amplitude * np.sin(2 * np.pi * fu * u / w + ph[0]) * np.cos(2 * np.pi * fv * v / h + ph[1])
+        out[i] = 0.37 / depth[i] * (1 + err)
+    return out.astype(np.float32)
+
+
+def held_out_frames(index: Path, limit: int = 8) -> list[Path]:
+    """Paths of up to ``limit`` ``split == val`` frames of a curated ``frames.parquet``."""
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(index, columns=["path", "split"]).to_pylist()
+    root = Path(index).resolve().parents[2]  # <root>/<dataset>/index/frames.parquet
+    return [root / r["path"] for r in rows if r["split"] == "val"][:limit]
+
+
+def run(out: Path, n: int = 6, hw: tuple[int, int] = (96, 320), index: Path | None = None) -> dict[str, Path]:
+    """Run the whole demo into ``out``; returns the written table paths."""
+    from PIL import Image
+
+    from eval.cli import run_predict, run_score
+    from eval.predict import save_preds, write_viz
+    from eval.table import build_table, load_results, write_table
+    from eval.targets import save_targets
+
+    out = Path(out)
+    images, depth, K = render_scene(n, hw)
+    img_dir = out / "images"
+    img_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, img in enumerate(images):
+        paths.append(img_dir / f"{i:05d}.png")
+        Image.fromarray(img).save(paths[-1])
+    targets = save_targets(out / "targets" / "demo.npz", depth, K, images=paths, dataset="demo", cloud=True)
+
+    model = build_row_prior(out / "models" / "row_prior.pt")
+    run_predict(model, targets, out / "preds" / "row_prior.npz", size=hw, viz=out / "viz" / "row_prior")
+    run_score(out / "preds" / "row_prior.npz", targets, out / "results" / "row_prior" / "demo.json",
+              max_depth=80.0, model="row_prior")
+    for seed in (0, 1):
+        pred = noisy_prediction(depth, seed)
+        save_preds(out / "preds" / f"noisy_depth_seed{seed}.npz", pred)
+        run_score(out / "preds" / f"noisy_depth_seed{seed}.npz", targets,
+                  out / "results" / "noisy_depth" / f"seed{seed}" / "demo.json", max_depth=80.0, model="noisy_depth")
+    write_viz(out / "viz" / "noisy_depth", paths, noisy_prediction(depth, 0))
+
+    if index is not None and Path(index).is_file():
+        frames = held_out_frames(index)
+        if frames:
+            frame_dir = out / "held_out"
+            frame_dir.mkdir(parents=True, exist_ok=True)
+            for p in frames:  # a folder of the held-out frames, so that predict reads them as any user folder
+                link = frame_dir / f"{p.parent.parent.name}_{p.parent.name}_{p.name}"
+                if not link.exists():
+                    link.write_bytes(p.read_bytes())
+            run_predict(model, frame_dir, out / "preds" / "held_out.npz", viz=out / "viz" / "held_out")
+
+    sources = [str(out / "results" / "row_prior"), str(out / "results" / "noisy_depth")]
+    table = build_table(load_results(sources), ref="row_prior", models=["row_prior", "noisy_depth"])
+    return write_table(table, out / "tables")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m eval.demo", description=__doc__.splitlines()[0])
+    ap.add_argument("out", type=Path, help="output folder")
+    ap.add_argument("--frames", type=int, default=6, help="rendered frames")
+    ap.add_argument("--index", type=Path, default=None, help="a curated frames.parquet: visualise its val frames")
+    args = ap.parse_args(argv)
+    paths = run(args.out, n=args.frames, index=args.index)
+    print(paths["md"].read_text())
+    print("written: " + ", ".join(str(p) for p in paths.values()))
+
+
+if __name__ == "__main__":
+    main()

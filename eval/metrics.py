@@ -1,0 +1,151 @@
+"""Depth metrics on masked pixels and point-cloud metrics on back-projected depth maps.
+
+Units follow the KITTI depth benchmark devkit, as in the KBR tables:
+
+===================  ==============================================  ========
+key                  definition (p = prediction, t = target)          unit
+===================  ==============================================  ========
+``abs_rel``          mean(|p - t| / t)                                 %
+``sq_rel``           mean((p - t)^2 / t^2)  (benchmark definition)     %
+``rmse``             sqrt(mean((p - t)^2))                             m
+``mae``              mean(|p - t|)                                     m
+``log_rmse``         sqrt(mean(e^2)), e = log p - log t                100 log(m)
+``log_si``           sqrt(mean(e^2) - mean(e)^2)                       100 log(m)
+``inv_rmse``         sqrt(mean((1/p - 1/t)^2))                         1/km
+``delta_1.25^k``     share of max(p/t, t/p) < 1.25^k                   %
+``precision_10``     share of predicted points within 10 cm of target  %
+``recall_10``        share of target points within 10 cm of prediction %
+``f_score_{5,10,20}`` 2PR / (P + R) at 5/10/20 cm                      %
+``chamfer``          mean NN distance pred->target + target->pred      m
+===================  ==============================================  ========
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from eval.geometry import backproject
+
+DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "log_rmse", "mae", "inv_rmse", "log_si",
+              "delta_1.25", "delta_1.25^2", "delta_1.25^3")
+CLOUD_THRESHOLDS_M = (0.05, 0.10, 0.20)
+CLOUD_KEYS = ("f_score_5", "f_score_10", "f_score_20", "precision_10", "recall_10", "chamfer")
+UNITS = {"abs_rel": "%", "sq_rel": "%", "rmse": "m", "mae": "m", "log_rmse": "100*log(m)", "log_si": "100*log(m)",
+         "inv_rmse": "1/km", "delta_1.25": "%", "delta_1.25^2": "%", "delta_1.25^3": "%", "f_score_5": "%",
+         "f_score_10": "%", "f_score_20": "%", "precision_10": "%", "recall_10": "%", "chamfer": "m"}
+HIGHER_IS_BETTER = {"delta_1.25", "delta_1.25^2", "delta_1.25^3", "f_score_5", "f_score_10", "f_score_20",
+                    "precision_10", "recall_10"}
+
+
+def depth_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    """Image-based depth metrics over valid pixels.
+
+    Args:
+        pred: (N,) aligned predicted depth, all > 0.
+        target: (N,) target depth, all > 0.
+
+    Returns:
+        A dict with ``DEPTH_KEYS`` (see the module table for units).
+    """
+    p = np.asarray(pred, dtype=np.float64).ravel()
+    t = np.asarray(target, dtype=np.float64).ravel()
+    if p.shape != t.shape:
+        raise ValueError(f"pred {p.shape} and target {t.shape} differ")
+    if p.size == 0:
+        raise ValueError("no valid pixels")
+    if (p <= 0).any() or (t <= 0).any():
+        raise ValueError("depth metrics need strictly positive depths (clip the prediction first)")
+    err = p - t
+    err_log = np.log(p) - np.log(t)
+    err_inv = 1000.0 * (1.0 / p - 1.0 / t)
+    ratio = np.maximum(p / t, t / p)
+    mean_log_sq = float(np.mean(err_log**2))
+    return {
+        "abs_rel": 100.0 * float(np.mean(np.abs(err) / t)),
+        "sq_rel": 100.0 * float(np.mean(err**2 / t**2)),
+        "rmse": float(np.sqrt(np.mean(err**2))),
+        "log_rmse": 100.0 * float(np.sqrt(mean_log_sq)),
+        "mae": float(np.mean(np.abs(err))),
+        "inv_rmse": float(np.sqrt(np.mean(err_inv**2))),
+        "log_si": 100.0 * float(np.sqrt(max(mean_log_sq - float(np.mean(err_log)) ** 2, 0.0))),
+        "delta_1.25": 100.0 * float(np.mean(ratio < 1.25)),
+        "delta_1.25^2": 100.0 * float(np.mean(ratio < 1.25**2)),
+        "delta_1.25^3": 100.0 * float(np.mean(ratio < 1.25**3)),
+    }
+
+
+def nn_distances(src: np.ndarray, dst: np.ndarray, workers: int = -1) -> np.ndarray:
+    """Distance from every ``src`` point to its nearest neighbour in ``dst`` (scipy's cKDTree).
+
+    Args:
+        src: (N, 3) query points.
+        dst: (M, 3) reference points, M >= 1.
+        workers: query threads (-1: all cores).
+
+    Returns:
+        (N,) float64 Euclidean distances.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(dst) == 0:
+        raise ValueError("empty reference cloud")
+    # The default (median-split) tree: on clouds made of surfaces it queries several times faster than the
+    # sliding-midpoint one, which builds faster but degrades when queries sit off the reference surface.
+    tree = cKDTree(dst)
+    dist, _ = tree.query(src, k=1, workers=workers)
+    return dist
+
+
+def precision_recall_f(pred_nn: np.ndarray, target_nn: np.ndarray, th: float) -> tuple[float, float, float]:
+    """Precision, recall and F-score (all in %) at a distance threshold.
+
+    Args:
+        pred_nn: (N,) distance from each predicted point to the target cloud.
+        target_nn: (M,) distance from each target point to the predicted cloud.
+        th: threshold in metres; a point is correct when its distance is ``< th``.
+
+    Returns:
+        (precision, recall, f_score), each in [0, 100]; F is 0 when P + R == 0.
+    """
+    p = float(np.mean(pred_nn < th))
+    r = float(np.mean(target_nn < th))
+    f = 2 * p * r / (p + r) if p + r > 0 else 0.0
+    return 100.0 * p, 100.0 * r, 100.0 * f
+
+
+def pointcloud_metrics(pred: np.ndarray, target: np.ndarray, mask: np.ndarray, K: np.ndarray,
+                       stride: int = 1, workers: int = -1) -> dict[str, float]:
+    """Point-cloud metrics (Ornek et al. 2022) from back-projecting prediction and target with ``K``.
+
+    Both clouds hold the same pixels (``mask``); each is searched with a KD-tree built on the other.
+
+    Args:
+        pred: (H, W) aligned predicted depth.
+        target: (H, W) target depth.
+        mask: (H, W) bool valid pixels.
+        K: (4, 4) intrinsics of the target resolution.
+        stride: query every ``stride``-th point only (an unbiased subsample; 1 = exact).
+        workers: KD-tree query threads.
+
+    Returns:
+        A dict with ``CLOUD_KEYS``.
+    """
+    if pred.shape != target.shape or mask.shape != target.shape:
+        raise ValueError(f"shapes differ: pred {pred.shape}, target {target.shape}, mask {mask.shape}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    pts_pred = backproject(pred, K, mask)
+    pts_target = backproject(target, K, mask)
+    if len(pts_pred) == 0:
+        raise ValueError("no valid pixels")
+    pred_nn = nn_distances(pts_pred[::stride], pts_target, workers)
+    target_nn = nn_distances(pts_target[::stride], pts_pred, workers)
+    out = {}
+    for th in CLOUD_THRESHOLDS_M:
+        p, r, f = precision_recall_f(pred_nn, target_nn, th)
+        cm = round(th * 100)
+        out[f"f_score_{cm}"] = f
+        if cm == 10:
+            out["precision_10"], out["recall_10"] = p, r
+    out["chamfer"] = float(pred_nn.mean() + target_nn.mean())
+    return {k: out[k] for k in CLOUD_KEYS}

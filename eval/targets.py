@@ -1,0 +1,193 @@
+"""The targets NPZ contract and per-dataset evaluation defaults.
+
+A targets NPZ holds one evaluation split:
+
+- ``depth`` (N, H, W) float32 metres, 0 = invalid;
+- ``K`` (N, 4, 4) float32 intrinsics at the depth resolution;
+- optional ``edge`` (N, H, W) bool depth-boundary masks (SYNS-Patches);
+- optional ``images``: (N,) str paths of the input images (absolute, or relative to the NPZ's folder), or
+  (N, h, w, 3) uint8 pixels;
+- optional ``shape`` (N, 2) int: the true (H_i, W_i) of item i when the split mixes image sizes; ``depth`` is
+  then zero-padded at the bottom/right to the largest size (padding keeps K exact and is invalid depth);
+- optional ``dataset`` (str) naming an entry of ``DATASETS`` (evaluation defaults) and ``cloud`` (bool:
+  whether K is the real camera, so that point-cloud metrics make sense).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """Evaluation defaults of one benchmark split, as in the KBR evaluation configs."""
+
+    size: tuple[int, int]  # network input (h, w): width 640, height keeping the aspect ratio (multiple of 32)
+    max_depth: float
+    crop: str = "none"
+    cloud: bool = True  # False where K is nominal: the table then reports delta < 1.25 instead of F-Score
+
+
+DATASETS: dict[str, DatasetSpec] = {
+    "kitti_eigen_benchmark": DatasetSpec((192, 640), 100.0),
+    "mannequin": DatasetSpec((384, 640), 100.0),
+    "ddad": DatasetSpec((384, 640), 250.0),
+    "diode_outdoor": DatasetSpec((480, 640), 150.0, cloud=False),
+    "sintel": DatasetSpec((288, 640), 100.0),
+    "syns_patches": DatasetSpec((192, 640), 100.0),
+    "diode_indoors": DatasetSpec((480, 640), 150.0, cloud=False),
+    "nyud": DatasetSpec((480, 640), 100.0, crop="nyud", cloud=False),
+    "tum": DatasetSpec((480, 640), 100.0, cloud=False),
+}
+
+
+def default_size(h: int, w: int, width: int = 640, multiple: int = 32) -> tuple[int, int]:
+    """Network input size for an (h, w) image: ``width`` wide, aspect kept, height rounded to ``multiple``."""
+    return max(multiple, int(round(h * width / w / multiple)) * multiple), width
+
+
+@dataclass
+class Targets:
+    """A loaded targets NPZ (see the module docstring)."""
+
+    depth: np.ndarray
+    K: np.ndarray
+    edge: np.ndarray | None = None
+    images: list[str] | np.ndarray | None = None
+    shape: np.ndarray | None = None
+    dataset: str | None = None
+    cloud: bool | None = None
+
+    def __len__(self) -> int:
+        return len(self.depth)
+
+    def item(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(depth (H_i, W_i), K (4, 4), edge (H_i, W_i) or None) of item ``i``, padding removed."""
+        d, e = self.depth[i], None if self.edge is None else self.edge[i]
+        if self.shape is not None:
+            h, w = (int(x) for x in self.shape[i])
+            d = d[:h, :w]
+            e = None if e is None else e[:h, :w]
+        return d, self.K[i], e
+
+    @property
+    def spec(self) -> DatasetSpec | None:
+        return DATASETS.get(self.dataset or "")
+
+
+def validate(t: Targets, name: str = "targets") -> None:
+    """Check shapes and dtypes of a ``Targets``; raise ``ValueError`` naming the field."""
+    if t.depth.ndim != 3:
+        raise ValueError(f"{name}: depth must be (N, H, W), got {t.depth.shape}")
+    n = len(t.depth)
+    if t.K.shape != (n, 4, 4):
+        raise ValueError(f"{name}: K must be ({n}, 4, 4), got {t.K.shape}")
+    if t.edge is not None and t.edge.shape != t.depth.shape:
+        raise ValueError(f"{name}: edge {t.edge.shape} does not match depth {t.depth.shape}")
+    if t.images is not None and len(t.images) != n:
+        raise ValueError(f"{name}: {len(t.images)} images for {n} depth maps")
+    if t.shape is not None and (t.shape.shape != (n, 2) or (t.shape > np.array(t.depth.shape[1:])).any()):
+        raise ValueError(f"{name}: shape must be ({n}, 2) within {t.depth.shape[1:]}, got {t.shape.shape}")
+    if not np.isfinite(t.depth).all():
+        raise ValueError(f"{name}: depth holds NaN/inf (use 0 for invalid pixels)")
+
+
+def save_targets(path: Path, depth, K, edge=None, images=None, shape=None, dataset: str | None = None,
+                 cloud: bool | None = None) -> Path:
+    """Write a targets NPZ atomically (temporary name, then rename).
+
+    Args:
+        path: output ``.npz``.
+        depth: (N, H, W) depth in metres (0 = invalid), or a list of (H_i, W_i) maps of mixed sizes
+            (zero-padded, and ``shape`` recorded).
+        K: (N, 4, 4) or (N, 3, 3) intrinsics at the depth resolution.
+        edge: optional (N, H, W) bool (or a list matching ``depth``).
+        images: optional list of N image paths (stored relative to ``path``'s folder when inside it) or
+            (N, h, w, 3) uint8.
+        shape: optional (N, 2) valid sizes (computed when ``depth`` is a list of mixed sizes).
+        dataset: optional name from ``DATASETS``.
+        cloud: optional; default ``DATASETS[dataset].cloud`` or True.
+
+    Returns:
+        ``path``.
+    """
+    from eval.geometry import pad_K
+
+    path = Path(path)
+    if isinstance(depth, (list, tuple)):
+        depth, sizes = stack_padded(depth)
+        if edge is not None:
+            edge, _ = stack_padded([np.asarray(e, dtype=bool) for e in edge])
+        if shape is None and len({tuple(s) for s in sizes}) > 1:
+            shape = sizes
+    depth = np.asarray(depth, dtype=np.float32)
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+    if cloud is None:
+        cloud = DATASETS[dataset].cloud if dataset in DATASETS else True
+    arrays = {"depth": depth, "K": pad_K(np.asarray(K)).reshape(len(depth), 4, 4), "cloud": np.array(bool(cloud))}
+    if edge is not None:
+        arrays["edge"] = np.asarray(edge, dtype=bool)
+    if shape is not None:
+        arrays["shape"] = np.asarray(shape, dtype=np.int32)
+    if dataset:
+        arrays["dataset"] = np.array(dataset)
+    if images is not None:
+        if isinstance(images, np.ndarray) and images.dtype == np.uint8:
+            arrays["images"] = images
+        else:
+            arrays["images"] = np.array([_relative(Path(p), path.parent.resolve()) for p in images])
+    t = Targets(depth=arrays["depth"], K=arrays["K"], edge=arrays.get("edge"), images=arrays.get("images"),
+                shape=arrays.get("shape"))
+    validate(t, str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+    return path
+
+
+def _relative(p: Path, root: Path) -> str:
+    p = p.resolve()
+    try:
+        return str(p.relative_to(root))
+    except ValueError:
+        return str(p)
+
+
+def load_targets(path: Path) -> Targets:
+    """Read and validate a targets NPZ; image paths are resolved against the NPZ's folder."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such targets file")
+    with np.load(path, allow_pickle=False) as z:
+        if "depth" not in z or "K" not in z:
+            raise ValueError(f"{path}: a targets NPZ needs 'depth' and 'K' (has {sorted(z.files)})")
+        images = z["images"] if "images" in z else None
+        if images is not None and images.dtype.kind == "U":
+            images = [str(p if Path(p).is_absolute() else (path.parent / p)) for p in images.tolist()]
+        t = Targets(depth=z["depth"].astype(np.float32, copy=False), K=z["K"].astype(np.float32),
+                    edge=z["edge"] if "edge" in z else None, images=images,
+                    shape=z["shape"] if "shape" in z else None,
+                    dataset=str(z["dataset"]) if "dataset" in z else None,
+                    cloud=bool(z["cloud"]) if "cloud" in z else None)
+    validate(t, str(path))
+    return t
+
+
+def stack_padded(maps: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack (H_i, W_i) maps into (N, H_max, W_max), zero-padding at the bottom/right.
+
+    Returns:
+        (stacked, sizes (N, 2) int32).
+    """
+    if not maps:
+        raise ValueError("no maps to stack")
+    sizes = np.array([m.shape[:2] for m in maps], dtype=np.int32)
+    h, w = sizes.max(axis=0)
+    out = np.zeros((len(maps), h, w) + maps[0].shape[2:], dtype=maps[0].dtype)
+    for i, m in enumerate(maps):
+        out[i, : m.shape[0], : m.shape[1]] = m
+    return out, sizes

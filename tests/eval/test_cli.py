@@ -1,0 +1,105 @@
+"""End to end on rendered frames with exact depth: convert-free targets -> predict -> score -> table."""
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from eval.demo import noisy_prediction
+from eval.predict import save_preds
+from eval.targets import save_targets
+from kbr import app
+
+runner = CliRunner()
+
+
+def kbr(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    return result.exit_code, result.output
+
+
+@pytest.fixture()
+def targets(tmp_path, scene, scene_dir):
+    _, depth, K = scene
+    return save_targets(tmp_path / "targets" / "scene.npz", depth, K, images=scene_dir[1], cloud=True)
+
+
+def test_predict_score_table_end_to_end(tmp_path, targets, tiny_model, scene):
+    code, out = kbr("eval", "predict", tiny_model, targets, "--out", tmp_path / "preds" / "tiny.npz",
+                    "--size", "32x64", "--viz", tmp_path / "viz")
+    assert code == 0, out
+    with np.load(tmp_path / "preds" / "tiny.npz") as z:
+        assert z["pred"].shape == (4, 32, 64)
+    assert len(list((tmp_path / "viz").glob("*.png"))) == 4
+
+    code, out = kbr("eval", "score", tmp_path / "preds" / "tiny.npz", targets, "--out",
+                    tmp_path / "results" / "tiny" / "scene.json", "--max-depth", 80)
+    assert code == 0, out
+    res = json.loads((tmp_path / "results" / "tiny" / "scene.json").read_text())
+    assert res["n_scored"] == 4 and res["align"] == "lsqr" and "f_score_10" in res["metrics"]
+
+    # a fixed synthetic prediction (two seeds) stands in for a second model
+    for seed in (0, 1):
+        save_preds(tmp_path / "preds" / f"syn{seed}.npz", noisy_prediction(scene[1], seed))
+        code, out = kbr("eval", "score", tmp_path / "preds" / f"syn{seed}.npz", targets, "--out",
+                        tmp_path / "results" / "synthetic" / f"seed{seed}" / "scene.json", "--max-depth", 80)
+        assert code == 0, out
+    code, out = kbr("eval", "table", tmp_path / "results" / "tiny", tmp_path / "results" / "synthetic",
+                    "--ref", "tiny", "--out", tmp_path / "tables")
+    assert code == 0, out
+    md = (tmp_path / "tables" / "table.md").read_text()
+    assert "| tiny * |" in md and "synthetic" in md and "±" in md
+    assert all((tmp_path / "tables" / f"table.{ext}").is_file() for ext in ("md", "tex", "csv", "png"))
+    # the near-exact synthetic prediction beats the untrained model
+    syn = json.loads((tmp_path / "results" / "synthetic" / "seed0" / "scene.json").read_text())
+    assert syn["metrics"]["abs_rel"] < res["metrics"]["abs_rel"]
+
+
+def test_predict_on_a_folder(tmp_path, scene_dir, tiny_model):
+    code, out = kbr("eval", "predict", tiny_model, scene_dir[0], "--out", tmp_path / "p.npz")
+    assert code == 0, out
+    with np.load(tmp_path / "p.npz") as z:
+        assert z["pred"].shape == (4, 320, 640)  # default: 640 wide, aspect kept (48x96 -> 320x640)
+
+
+def test_exact_prediction_scores_perfectly(tmp_path, targets, scene):
+    save_preds(tmp_path / "p.npz", 2.0 / scene[1] + 0.3)
+    code, out = kbr("eval", "score", tmp_path / "p.npz", targets, "--out", tmp_path / "m.json")
+    assert code == 0, out
+    m = json.loads((tmp_path / "m.json").read_text())["metrics"]
+    assert m["abs_rel"] < 1e-3 and m["f_score_5"] == pytest.approx(100)
+
+
+def test_cli_errors(tmp_path, targets):
+    save_preds(tmp_path / "p.npz", np.ones((4, 8, 8)))
+    code, out = kbr("eval", "score", tmp_path / "p.npz", targets, "--align", "mean", "--out", tmp_path / "m.json")
+    assert code == 2 and "lsqr, median, none" in out
+    code, out = kbr("eval", "score", tmp_path / "missing.npz", targets)
+    assert code == 2 and "no such predictions file" in out
+    code, out = kbr("eval", "predict", tmp_path / "p.npz", targets, "--size", "big")
+    assert code == 2 and "HxW" in out
+    code, out = kbr("eval", "convert", "sintel", tmp_path, "--out", tmp_path / "s.npz")
+    assert code == 2 and "skipped sintel" in out
+    code, out = kbr("eval", "convert", "sintel", tmp_path, "--opt", "novalue")
+    assert code == 2 and "KEY=VALUE" in out
+    code, out = kbr("eval", "table", tmp_path, "--ref", "x", "--out", tmp_path / "t")
+    assert code == 2 and "no metrics files" in out
+
+
+def test_demo_runs(tmp_path):
+    from eval.demo import run
+
+    # a curated index whose val frames get predicted and visualised (they carry no depth)
+    root = tmp_path / "data"
+    (root / "demo" / "frames" / "v" / "0").mkdir(parents=True)
+    Image.fromarray(np.zeros((24, 40, 3), np.uint8)).save(root / "demo" / "frames" / "v" / "0" / "000001.jpg")
+    (root / "demo" / "index").mkdir()
+    pq.write_table(pa.table({"path": ["demo/frames/v/0/000001.jpg"] * 2, "split": ["val", "train"]}),
+                   root / "demo" / "index" / "frames.parquet")
+    paths = run(tmp_path / "demo", n=3, hw=(48, 96), index=root / "demo" / "index" / "frames.parquet")
+    assert "row_prior *" in paths["md"].read_text() and paths["png"].is_file()
+    assert len(list((tmp_path / "demo" / "viz" / "held_out").glob("*.png"))) == 1

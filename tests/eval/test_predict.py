@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+from PIL import Image
+
+from eval.predict import (
+    LOADERS,
+    is_torchscript,
+    list_images,
+    load_model,
+    load_preds,
+    predict,
+    read_image,
+    register_loader,
+    save_preds,
+    write_viz,
+)
+from eval.viz import colourise
+
+torch = pytest.importorskip("torch")
+
+
+def test_torchscript_detected_and_loaded(tiny_model, tmp_path):
+    assert is_torchscript(tiny_model)
+    torch.save({"model": {}}, tmp_path / "last.pt")  # a plain checkpoint is not TorchScript
+    assert not is_torchscript(tmp_path / "last.pt")
+    with pytest.raises(ValueError, match="not a checkpoint any loader knows"):
+        load_model(tmp_path / "last.pt")
+    with pytest.raises(FileNotFoundError):
+        load_model(tmp_path / "missing.pt")
+    model = load_model(tiny_model)
+    assert model(torch.rand(2, 3, 8, 16)).shape == (2, 1, 8, 16)
+
+
+def test_registry_takes_a_new_loader(tmp_path):
+    ckpt = tmp_path / "best.pt"
+    ckpt.write_bytes(b"kbr")
+    calls = []
+    register_loader("fake", lambda p: p.name == "best.pt", lambda p, d: calls.append((p, d)) or "model")
+    try:
+        assert load_model(ckpt, "cpu") == "model" and calls == [(ckpt, "cpu")]
+        assert LOADERS[0].name == "fake"
+    finally:
+        LOADERS[:] = [x for x in LOADERS if x.name != "fake"]
+
+
+def test_predict_shapes_and_output_forms(tiny_model, scene):
+    images = list(scene[0])
+    model = load_model(tiny_model)
+    pred = predict(model, images, (32, 64), batch_size=3)
+    assert pred.shape == (4, 32, 64) and pred.dtype == np.float32 and (pred > 0).all()
+
+    def squeezed(x):
+        return model(x)[:, 0]
+
+    assert np.allclose(predict(squeezed, images, (32, 64)), pred)
+    with pytest.raises(ValueError, match="expected"):
+        predict(lambda x: x, images, (32, 64))
+
+
+def test_images_and_preds_io(tmp_path, scene_dir):
+    folder, paths = scene_dir
+    (folder / "notes.txt").write_text("not an image")
+    assert list_images(folder) == sorted(paths)
+    with pytest.raises(ValueError, match="no images"):
+        list_images(tmp_path)
+    assert read_image(np.zeros((4, 5), np.uint8)).shape == (4, 5, 3)
+    (tmp_path / "bad.png").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="cannot read"):
+        read_image(tmp_path / "bad.png")
+    p = save_preds(tmp_path / "p.npz", np.ones((2, 3, 4)))
+    assert load_preds(p).shape == (2, 3, 4)
+    with pytest.raises(ValueError, match=r"\(N, H, W\)"):
+        save_preds(tmp_path / "q.npz", np.ones((3, 4)))
+
+
+def test_viz_side_by_side(tmp_path, scene):
+    images = scene[0][:2]
+    out = write_viz(tmp_path / "viz", images, np.random.default_rng(0).random((2, 10, 20)), names=["a", "b"])
+    assert [p.name for p in out] == ["a.png", "b.png"]
+    assert Image.open(out[0]).size == (2 * images.shape[2], images.shape[1])
+    col = colourise(np.array([[0.0, 1.0], [2.0, np.nan]]))
+    assert col.shape == (2, 2, 3) and col[0, 0].sum() == 0 and col[1, 1].sum() == 0 and col[1, 0].sum() > 0

@@ -1,0 +1,53 @@
+import numpy as np
+import pytest
+
+from eval.geometry import intrinsics
+from eval.targets import DATASETS, Targets, default_size, load_targets, save_targets, stack_padded, validate
+
+
+def test_roundtrip_with_relative_image_paths(tmp_path, scene):
+    _, depth, K = scene
+    imgs = [tmp_path / "img" / f"{i}.png" for i in range(len(depth))]
+    p = save_targets(tmp_path / "t.npz", depth, K[:, :3, :3], images=imgs, dataset="sintel")
+    with np.load(p) as z:
+        assert z["images"][0] == "img/0.png" and bool(z["cloud"])
+    t = load_targets(p)
+    assert t.depth.shape == depth.shape and t.K.shape == (len(depth), 4, 4) and t.dataset == "sintel"
+    assert t.images[0] == str(tmp_path / "img" / "0.png") and t.spec is DATASETS["sintel"]
+    assert not (tmp_path / "t.npz.tmp.npz").exists()
+
+
+def test_mixed_sizes_are_padded_and_cropped_back(tmp_path):
+    a, b = np.full((4, 6), 2.0, np.float32), np.full((5, 3), 3.0, np.float32)
+    K = np.stack([intrinsics(1, 1, 0, 0)] * 2)
+    t = load_targets(save_targets(tmp_path / "t.npz", [a, b], K, dataset="tum"))
+    assert t.depth.shape == (2, 5, 6) and t.shape.tolist() == [[4, 6], [5, 3]] and t.cloud is False
+    assert np.array_equal(t.item(1)[0], b) and t.depth[1, :, 3:].max() == 0
+
+
+def test_invalid_values_become_zero(tmp_path):
+    d = np.array([[[1.0, np.nan], [np.inf, -2.0]]], np.float32)
+    t = load_targets(save_targets(tmp_path / "t.npz", d, intrinsics(1, 1, 0, 0)[None]))
+    assert t.depth.tolist() == [[[1.0, 0.0], [0.0, 0.0]]]
+
+
+def test_validation_errors(tmp_path):
+    d = np.ones((2, 3, 4), np.float32)
+    with pytest.raises(ValueError, match="K must be"):
+        validate(Targets(d, np.ones((3, 4, 4))))
+    with pytest.raises(ValueError, match="edge"):
+        validate(Targets(d, np.ones((2, 4, 4)), edge=np.ones((2, 3, 3), bool)))
+    with pytest.raises(ValueError, match="images"):
+        validate(Targets(d, np.ones((2, 4, 4)), images=["a"]))
+    with pytest.raises(FileNotFoundError):
+        load_targets(tmp_path / "missing.npz")
+    np.savez(tmp_path / "bad.npz", pred=d)
+    with pytest.raises(ValueError, match="needs 'depth' and 'K'"):
+        load_targets(tmp_path / "bad.npz")
+
+
+def test_helpers():
+    assert default_size(375, 1242) == (192, 640) and default_size(480, 640) == (480, 640)
+    out, sizes = stack_padded([np.ones((2, 2)), np.ones((1, 3))])
+    assert out.shape == (2, 2, 3) and sizes.tolist() == [[2, 2], [1, 3]]
+    assert DATASETS["kitti_eigen_benchmark"].size == (192, 640) and DATASETS["nyud"].crop == "nyud"
