@@ -121,10 +121,10 @@ def plan(row: ManifestRow, cfg: CurateConfig, rejects: dict) -> Plan:
     return Plan(row, rec, OK, None, cfg.frame_params(row, rec.get("sha256", ""), kept_bounds(shots)), shots)
 
 
-def plans(rows: list[ManifestRow], cfg: CurateConfig) -> list[Plan]:
+def plans(rows: list[ManifestRow], cfg: CurateConfig, warn: bool = False) -> list[Plan]:
     rejects = read_rejects(cfg.rejects) if cfg.rejects and cfg.kind == "cribstv" else {}
     out = [plan(row, cfg, rejects) for row in rows]
-    if rejects:
+    if rejects and warn:
         for msg in unknown_rejects(rejects, {p.row.video_id: len(p.shots) for p in out if p.shots}):
             console.print(f"[yellow]warning: {msg}")
     return out
@@ -170,11 +170,7 @@ def scenes_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
         rec = read_json(cfg.videos_dir / f"{row.video_id}.json") or {}
         if rec.get("status") == OK:
             tasks.append(cfg.shot_task(row, rec))
-    results = run_pool(detect_video, tasks, cfg.jobs, "shots")
-    for res in results:
-        if res["status"] == "corrupt":
-            invalidate(cfg.videos_dir, res["video_id"], res["status"], res["error"])
-    return results
+    return _run_decoding(detect_video, tasks, cfg, "shots")
 
 
 def frames_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
@@ -182,7 +178,12 @@ def frames_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
     todo = [FrameTask(p.row.video_id, cfg.videos_dir / p.rec["file"], cfg.root,
                       cfg.data_dir / "frames" / p.row.video_id, p.params, cfg.seek, cfg.min_seek_gap_s,
                       cfg.encode_threads) for p in plans(rows, cfg) if p.params is not None]
-    results = run_pool(extract_video, todo, cfg.jobs, "frames")
+    return _run_decoding(extract_video, todo, cfg, "frames")
+
+
+def _run_decoding(fn: Callable[[object], dict], tasks: list, cfg: CurateConfig, label: str) -> list[dict]:
+    """A stage that decodes videos: a file found corrupt there is invalidated so the next run fetches it again."""
+    results = run_pool(fn, tasks, cfg.jobs, label)
     for res in results:
         if res["status"] == "corrupt":
             invalidate(cfg.videos_dir, res["video_id"], res["status"], res["error"])
@@ -261,7 +262,7 @@ def _scene_rows(p: Plan, part: pa.Table | None, cfg: CurateConfig) -> list[dict]
 def index_stage(rows: list[ManifestRow], cfg: CurateConfig) -> tuple[pa.Table, pa.Table, pa.Table | None]:
     """Gather every row's committed records into ``index/{videos,frames}.parquet`` (+ ``scenes`` for CribsTV)."""
     vrows, parts, scenes = [], [], []
-    for p in plans(rows, cfg):
+    for p in plans(rows, cfg, warn=True):
         frames_dir = cfg.data_dir / "frames" / p.row.video_id
         vrow = _video_row(p, read_json(frames_dir / DONE), cfg)
         vrows.append(vrow)
