@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(BIN)/pip install --upgrade --quiet pip
 	$(BIN)/pip install --quiet -c constraints.txt -e ".[all,dev]"
 	$(BIN)/pip install --quiet --no-deps -c constraints.txt "scenedetect>=0.7,<0.8"
-	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, torch, torchvision, timm, kornia, scipy, h5py; \
+	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, pycolmap, torch, torchvision, timm, kornia, scipy, h5py; \
 		print('kbr: environment ok, OpenCV', cv2.__version__, 'PySceneDetect', scenedetect.__version__)"
 	touch $@
 
@@ -50,6 +50,7 @@ bench: setup
 	$(BIN)/python bench/extract.py
 	$(BIN)/python bench/scenes.py
 	$(BIN)/python bench/eval_score.py
+	$(BIN)/python bench/colmap.py
 
 lint: setup
 	$(BIN)/ruff check .

@@ -59,6 +59,13 @@ SHOTS = {
     "rejects": (Annotated[Path | None, Opt("--rejects", help="video_id,scene,reason CSV of manual rejects "
                                            "(default: <manifest stem>_rejects.csv beside the manifest)")], None),
 }
+COLMAP = {
+    "colmap": (Annotated[bool, Opt("--colmap", help="also estimate each video's intrinsics with COLMAP")], False),
+    "colmap_frames": (Annotated[int, Opt("--colmap-frames", min=10, help="consecutive kept frames per "
+                                         "reconstruction")], 200),
+    "keep_workspace": (Annotated[bool, Opt("--keep-workspace", help="keep COLMAP's workspace under "
+                                           "<dataset>/colmap/<video_id>/")], False),
+}
 DOWNLOAD = {
     "fmt": (Annotated[str, Opt("--format", help="yt-dlp format selector")], FORMAT),
     "retries": (Annotated[int, Opt("--retries", min=0, help="extra attempts for transient failures")], 2),
@@ -133,10 +140,11 @@ def _download_options(o: dict) -> DownloadOptions:
 
 def _config(manifest: Path, o: dict):
     """Resolve every option group into a CurateConfig; defaults for groups a command does not take."""
+    from curate.intrinsics import IntrinsicsParams
     from curate.pipeline import CurateConfig
     from curate.scenes import DetectParams, Thresholds
 
-    o = {**{k: v for g in (BASE, FRAMES, SHOTS) for k, (_, v) in g.items()}, **o}
+    o = {**{k: v for g in (BASE, FRAMES, SHOTS, COLMAP) for k, (_, v) in g.items()}, **o}
     kind = o["kind"] or ("cribstv" if manifest.stem.lower().startswith("cribstv") else "slowtv")
     if kind not in ("slowtv", "cribstv"):
         raise _fail(f"--kind {kind!r}: choose slowtv or cribstv")
@@ -162,7 +170,9 @@ def _config(manifest: Path, o: dict):
                             margin_s=o["shot_margin_s"]),
         thresholds=Thresholds(min_shot_s=o["min_shot_s"], static_px=o["static_px"], zoom_ratio=o["zoom_ratio"],
                               blur_var=o["blur_var"]),
-        rejects=rejects if rejects.is_file() else None, shot_train_frac=o["shot_train_frac"])
+        rejects=rejects if rejects.is_file() else None, shot_train_frac=o["shot_train_frac"],
+        intrinsics=IntrinsicsParams(n_frames=o["colmap_frames"], min_frames=min(30, o["colmap_frames"])),
+        keep_workspace=o["keep_workspace"])
 
 
 def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
@@ -185,10 +195,10 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
 
 
 @app.command("all")
-@_with(BASE, FRAMES, SHOTS, DOWNLOAD)
+@_with(BASE, FRAMES, SHOTS, COLMAP, DOWNLOAD)
 def all_(manifest: Path, opts: dict) -> None:
-    """Download -> [shots, CribsTV] -> frames -> index: writes ROOT/<dataset>/index/*.parquet."""
-    _run(manifest, opts, ("download", "scenes", "frames"))
+    """Download -> [shots, CribsTV] -> frames -> [intrinsics, --colmap] -> index: ROOT/<dataset>/index/*.parquet."""
+    _run(manifest, opts, ("download", "scenes", "frames") + (("intrinsics",) if opts["colmap"] else ()))
 
 
 @app.command()
@@ -210,6 +220,16 @@ def scenes(manifest: Path, opts: dict) -> None:
 def frames(manifest: Path, opts: dict) -> None:
     """Extract frames of every downloaded video, then refresh the index."""
     _run(manifest, opts, ("frames",))
+
+
+@app.command()
+@_with(BASE, FRAMES, SHOTS, COLMAP)
+def intrinsics(manifest: Path, opts: dict) -> None:
+    """Estimate each extracted video's camera intrinsics with COLMAP (pycolmap), then refresh the index.
+
+    A video without an accepted reconstruction keeps the dataset's default K (k_source=default) or none.
+    """
+    _run(manifest, opts, ("intrinsics",))
 
 
 @app.command()

@@ -40,6 +40,10 @@ FRAMES = pa.schema([
     ("fy", pa.float64()),
     ("cx", pa.float64()),
     ("cy", pa.float64()),
+    ("k1", pa.float64()),  # lens distortion (COLMAP's, normalised coordinates); never folded into K
+    ("k2", pa.float64()),
+    ("p1", pa.float64()),
+    ("p2", pa.float64()),
 ])
 
 VIDEOS = pa.schema([
@@ -68,7 +72,15 @@ VIDEOS = pa.schema([
     ("fy", pa.float64()),
     ("cx", pa.float64()),
     ("cy", pa.float64()),
-    ("k_source", pa.string()),
+    ("k1", pa.float64()),
+    ("k2", pa.float64()),
+    ("p1", pa.float64()),
+    ("p2", pa.float64()),
+    ("camera_model", pa.string()),
+    ("k_source", pa.string()),  # colmap, default or null
+    ("k_status", pa.string()),  # the intrinsics stage's outcome (ok or why COLMAP was not accepted)
+    ("k_error", pa.string()),
+    ("k_registered", pa.int32()),
 ])
 
 # CribsTV: one row per detected shot, kept or not, with the measurements behind its verdict.

@@ -1,4 +1,4 @@
-"""The curate stages over a manifest: download -> [shots] -> frames -> index, per-video workers in a pool.
+"""The curate stages over a manifest: download -> [shots] -> frames -> [intrinsics] -> index, per-video workers.
 
 Each worker takes one task and returns a status dict; failures are values, never exceptions that stop
 the run. Every stage reads only what earlier stages committed to disk, so any stage can be rerun alone
@@ -8,6 +8,7 @@ and a killed run resumes where it stopped.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -24,6 +25,15 @@ from curate.contact import write_html, write_png
 from curate.download import DownloadOptions, DownloadTask, fetch_video, invalidate
 from curate.frames import DONE, PART, FrameParams, FrameTask, extract_video
 from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_table
+from curate.intrinsics import (
+    DISTORTION,
+    IntrinsicsParams,
+    IntrinsicsTask,
+    estimate_video,
+    read_frames,
+    read_result,
+    scale_intrinsics,
+)
 from curate.manifest import ManifestRow
 from curate.sampling import assign_shot_splits, assign_splits
 from curate.scenes import DetectParams, ShotTask, Thresholds, detect_video
@@ -62,6 +72,8 @@ class CurateConfig:
     thresholds: Thresholds = field(default_factory=Thresholds)
     rejects: Path | None = None
     shot_train_frac: float = 0.95
+    intrinsics: IntrinsicsParams = field(default_factory=IntrinsicsParams)
+    keep_workspace: bool = False
 
     @property
     def data_dir(self) -> Path:
@@ -181,6 +193,21 @@ def frames_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
     return _run_decoding(extract_video, todo, cfg, "frames")
 
 
+def intrinsics_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
+    """COLMAP intrinsics for every video whose frames are extracted with the current parameters."""
+    tasks = []
+    for p in plans(rows, cfg):
+        done = read_json(cfg.data_dir / "frames" / p.row.video_id / DONE)
+        if p.params is None or not done or done.get("key") != p.params.key() or done["status"] != OK:
+            continue
+        frames, width, height = read_frames(cfg.root, cfg.dataset, p.row.video_id)
+        fallback = default_k(cfg, width, height)
+        tasks.append(IntrinsicsTask(p.row.video_id, cfg.root, cfg.dataset, tuple(frames), width, height,
+                                    fallback[:4] if fallback[4] else None, cfg.intrinsics, cfg.keep_workspace,
+                                    threads=max(1, (os.cpu_count() or 1) // max(1, cfg.jobs))))
+    return run_pool(estimate_video, tasks, cfg.jobs, "colmap")
+
+
 def _run_decoding(fn: Callable[[object], dict], tasks: list, cfg: CurateConfig, label: str) -> list[dict]:
     """A stage that decodes videos: a file found corrupt there is invalidated so the next run fetches it again."""
     results = run_pool(fn, tasks, cfg.jobs, label)
@@ -198,6 +225,22 @@ def default_k(cfg: CurateConfig, width: int | None, height: int | None) -> tuple
     return fx * width / w0, fy * height / h0, cx * width / w0, cy * height / h0, "default"
 
 
+def camera(cfg: CurateConfig, video_id: str, width: int | None, height: int | None) -> dict:
+    """K at the stored size and its provenance: an accepted COLMAP result, else the dataset default (or nulls)."""
+    fx, fy, cx, cy, source = default_k(cfg, width, height)
+    cam = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "k_source": source, "camera_model": None,
+           "k_status": None, "k_error": None, "k_registered": None, **dict.fromkeys(DISTORTION)}
+    res = read_result(cfg.root, cfg.dataset, video_id)
+    if not res or not width or not height:
+        return cam
+    cam.update(k_status=res.get("status"), k_error=res.get("error"), k_registered=res.get("n_registered"))
+    if res.get("status") == OK and res.get("k_source") == "colmap":
+        k = scale_intrinsics(res, (res["width"], res["height"]), (width, height))
+        cam.update({name: k[name] for name in ("fx", "fy", "cx", "cy", "camera_model", *DISTORTION)},
+                   k_source="colmap")
+    return cam
+
+
 def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:
     row, rec = p.row, p.rec
     status, error = p.status, p.error
@@ -209,7 +252,7 @@ def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:
         else:
             status, error = done["status"], done["error"]
     params = p.params or cfg.frame_params(row, "")
-    fx, fy, cx, cy, k_source = default_k(cfg, rec.get("width"), rec.get("height"))
+    cam = camera(cfg, row.video_id, rec.get("width"), rec.get("height"))
     return {
         "video_id": row.video_id, "seq": row.seq, "url": row.url, "path": str(row.path) if row.path else None,
         "category": row.category, "subcategory": row.subcategory, "status": status, "error": error,
@@ -217,8 +260,7 @@ def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:
         "width": rec.get("width"), "height": rec.get("height"), "vcodec": rec.get("vcodec"),
         "format_id": rec.get("format_id"), "bytes": rec.get("bytes"), "sha256": rec.get("sha256"),
         "downloader_version": rec.get("downloader_version"), "trim_start_s": float(params.trim_start_s),
-        "trim_end_s": float(params.trim_end_s), "n_frames": done["n_frames"] if status == OK else 0,
-        "fx": fx, "fy": fy, "cx": cx, "cy": cy, "k_source": k_source,
+        "trim_end_s": float(params.trim_end_s), "n_frames": done["n_frames"] if status == OK else 0, **cam,
     }
 
 
@@ -232,7 +274,7 @@ def _frame_rows(part: pa.Table, p: Plan, vrow: dict, cfg: CurateConfig) -> pa.Ta
     n = part.num_rows
     cols = {name: part.column(name) for name in part.column_names}
     const = {"dataset": cfg.dataset, "category": p.row.category, "subcategory": p.row.subcategory,
-             "fx": vrow["fx"], "fy": vrow["fy"], "cx": vrow["cx"], "cy": vrow["cy"]}
+             **{k: vrow[k] for k in ("fx", "fy", "cx", "cy", *DISTORTION)}}
     for name, value in const.items():
         cols[name] = pa.array([value] * n, FRAMES.field(name).type)
     if cfg.kind == "cribstv":
@@ -306,4 +348,6 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str]) -> tu
         scenes_stage(rows, cfg)
     if "frames" in stages:
         frames_stage(rows, cfg)
+    if "intrinsics" in stages:
+        intrinsics_stage(rows, cfg)
     return index_stage(rows, cfg)
