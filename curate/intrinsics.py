@@ -29,16 +29,22 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
-
 from curate import colmap
+from curate.camera import (
+    DISTORTION,
+    PARAM_NAMES,
+    check_camera,
+    fov_deg,
+    scale_intrinsics,
+    split_params,
+)
 from curate.util import TMP_MARK, atomic_write_json, read_json, tmp_name
+from curate.windows import Row, candidate_windows, motion_score, select_windows, spread, thumbnail
 
 RESULT = "intrinsics.json"
 WORKSPACE = "workspace"
@@ -48,17 +54,6 @@ FAILURES = ("colmap_error", "no_matches", "no_initial_pair", "too_few_registered
             "implausible_focal")
 NOT_STORED = ("io_error", "colmap_unavailable", "missing_frames", "error")  # not the video's fault: retried
 
-# Names of each camera model's parameters, in COLMAP's order.
-PARAM_NAMES = {
-    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
-    "PINHOLE": ("fx", "fy", "cx", "cy"),
-    "SIMPLE_RADIAL": ("f", "cx", "cy", "k1"),
-    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
-    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
-}
-DISTORTION = ("k1", "k2", "p1", "p2")
-
-Row = tuple[int, int, str]  # (segment, frame, path relative to the data root)
 
 
 @dataclass(frozen=True)
@@ -169,88 +164,6 @@ def out_dir(root: Path, dataset: str, video_id: str) -> Path:
     return Path(root) / dataset / "colmap" / video_id
 
 
-def candidate_windows(rows: list[Row], n_frames: int) -> list[tuple[int, int]]:
-    """Windows of up to `n_frames` consecutive rows that never jump over a missing segment.
-
-    Args:
-        rows: one video's kept frames sorted by (segment, frame).
-        n_frames: window length.
-
-    Returns:
-        ``(start, stop)`` row slices, sorted and unique; windows start at each segment's first frame and
-        every ``n_frames // 2`` rows, and are full length wherever the run of adjacent segments allows.
-    """
-    runs, start = [], 0
-    for i in range(1, len(rows) + 1):
-        if i == len(rows) or rows[i][0] - rows[i - 1][0] > 1:
-            runs.append((start, i))
-            start = i
-    stride = max(1, n_frames // 2)
-    out: set[tuple[int, int]] = set()
-    for lo, hi in runs:
-        if hi - lo <= n_frames:
-            out.add((lo, hi))
-            continue
-        starts = set(range(lo, hi, stride))
-        starts |= {i for i in range(lo, hi) if i == lo or rows[i][0] != rows[i - 1][0]}
-        for s in starts:
-            s = min(s, hi - n_frames)
-            out.add((s, s + n_frames))
-    return sorted(out)
-
-
-def spread(items: list, k: int) -> list:
-    """At most `k` items evenly spaced over `items`, first and last included."""
-    if len(items) <= k:
-        return list(items)
-    return [items[int(round(i))] for i in np.linspace(0, len(items) - 1, k)]
-
-
-def thumbnail(path: Path, size: tuple[int, int] = (64, 36)) -> np.ndarray:
-    """Grey thumbnail in [0, 1], (h, w) float32; JPEG draft mode decodes at 1/2..1/8 scale, so it is cheap."""
-    from PIL import Image  # noqa: PLC0415 - Pillow is in the curate extra, not the core install
-
-    with Image.open(path) as img:
-        img.draft("L", (size[0] * 2, size[1] * 2))
-        return np.asarray(img.convert("L").resize(size, Image.BILINEAR), np.float32) / 255.0
-
-
-def motion_score(thumbs: list[np.ndarray]) -> float:
-    """Median over consecutive thumbnails of the mean absolute difference after removing each one's mean.
-
-    Args:
-        thumbs: grey thumbnails (h, w) in [0, 1], in time order.
-
-    Returns:
-        ~0 for a still camera (JPEG noise), a few hundredths and up for a moving one.
-    """
-    if len(thumbs) < 2:
-        return 0.0
-    diffs = [float(np.abs((a - a.mean()) - (b - b.mean())).mean()) for a, b in zip(thumbs, thumbs[1:])]
-    return float(np.median(diffs))
-
-
-def select_windows(scored: list[tuple[tuple[int, int], float]], params: IntrinsicsParams) -> list[tuple[int, int]]:
-    """Rank candidate windows and keep the best `params.n_windows` that overlap each other by at most half.
-
-    Args:
-        scored: ``((start, stop), motion_score)`` per candidate.
-
-    Returns:
-        Windows, best first: longest first, then most motion, then earliest. Windows shorter than
-        `min_frames` or below `min_motion` are dropped.
-    """
-    ok = [(w, s) for w, s in scored if w[1] - w[0] >= params.min_frames and s >= params.min_motion]
-    ok.sort(key=lambda ws: (-(ws[0][1] - ws[0][0]), -ws[1], ws[0][0]))
-    picked: list[tuple[int, int]] = []
-    for (lo, hi), _ in ok:
-        if all(min(hi, b) - max(lo, a) <= (hi - lo) / 2 for a, b in picked):
-            picked.append((lo, hi))
-        if len(picked) == params.n_windows:
-            break
-    return picked
-
-
 def retry_plan(params: IntrinsicsParams, n_windows: int) -> list[Attempt]:
     """The attempts to try, in order, at most `params.max_attempts`.
 
@@ -267,71 +180,6 @@ def retry_plan(params: IntrinsicsParams, n_windows: int) -> list[Attempt]:
             if len(plan) == params.max_attempts:
                 return plan
     return plan
-
-
-def split_params(model: str, params: tuple[float, ...] | list[float]) -> dict:
-    """COLMAP's parameter vector as named pixel/distortion values.
-
-    Returns:
-        ``{fx, fy, cx, cy, k1, k2, p1, p2}``; a single focal length fills both fx and fy, a distortion term
-        the model lacks is 0.0.
-    """
-    names = PARAM_NAMES[model]
-    if len(params) != len(names):
-        raise ValueError(f"{model} has {len(names)} parameters, got {len(params)}")
-    v = dict(zip(names, (float(p) for p in params)))
-    if "f" in v:
-        v["fx"] = v["fy"] = v.pop("f")
-    return {k: v.get(k, 0.0) for k in ("fx", "fy", "cx", "cy", *DISTORTION)}
-
-
-def scale_intrinsics(k: dict, from_size: tuple[int, int], to_size: tuple[int, int]) -> dict:
-    """Rescale fx, cx by the width ratio and fy, cy by the height ratio (COLMAP's corner-origin convention);
-    distortion terms live in normalised coordinates and are unchanged."""
-    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
-    return {**k, "fx": k["fx"] * sx, "cx": k["cx"] * sx, "fy": k["fy"] * sy, "cy": k["cy"] * sy}
-
-
-def fov_deg(f_px: float, side_px: float) -> float:
-    """Field of view in degrees across a side of `side_px` pixels for focal length `f_px`."""
-    return math.degrees(2 * math.atan(side_px / (2 * f_px)))
-
-
-def check_camera(k: dict, size: tuple[int, int], n_registered: int, n_images: int, mean_reproj_px: float,
-                 params: IntrinsicsParams) -> tuple[str, str | None]:
-    """Accept or reject one reconstruction.
-
-    Args:
-        k: named intrinsics (`split_params`) at image size `size` = (width, height).
-        n_registered, n_images: registered frames and frames in the window.
-        mean_reproj_px: mean reprojection error, pixels.
-
-    Returns:
-        ``(status, error)``: ``("ok", None)`` or a failure class with the reason.
-    """
-    need = max(params.min_registered, math.ceil(params.min_registered_frac * n_images))
-    if n_registered < need:
-        return "too_few_registered", f"{n_registered}/{n_images} frames registered, need {need}"
-    w, h = size
-    f_long = k["fx"] if w >= h else k["fy"]
-    if not (np.isfinite(f_long) and f_long > 0):
-        return "implausible_focal", f"focal length {f_long}"
-    fov = fov_deg(f_long, max(w, h))
-    lo, hi = params.fov_deg
-    if not lo <= fov <= hi:
-        return "implausible_focal", f"f = {f_long:.1f} px gives a {fov:.1f} deg field of view, outside [{lo}, {hi}]"
-    if abs(k["fx"] / k["fy"] - 1) > params.max_aspect:
-        return "implausible_focal", f"fx/fy = {k['fx'] / k['fy']:.3f}"
-    if not mean_reproj_px <= params.max_reproj_px:
-        return "high_reproj_error", f"mean reprojection error {mean_reproj_px:.2f} px > {params.max_reproj_px}"
-    return "ok", None
-
-
-def K_matrix(result: dict) -> np.ndarray | None:  # noqa: N802 - K is the field's name
-    """(3, 3) float64 intrinsics from a result; the skew slot is always 0. None when the result has no K."""
-    if result.get("fx") is None:
-        return None
-    return np.array([[result["fx"], 0.0, result["cx"]], [0.0, result["fy"], result["cy"]], [0.0, 0.0, 1.0]])
 
 
 def task_key(task: IntrinsicsTask, version: str | None) -> str:

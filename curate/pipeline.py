@@ -21,19 +21,12 @@ import pyarrow.parquet as pq
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from curate.camera import DISTORTION, scale_intrinsics
 from curate.contact import write_html, write_png
 from curate.download import DownloadOptions, DownloadTask, fetch_video, invalidate
 from curate.frames import DONE, PART, FrameParams, FrameTask, extract_video
 from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_table
-from curate.intrinsics import (
-    DISTORTION,
-    IntrinsicsParams,
-    IntrinsicsTask,
-    estimate_video,
-    read_frames,
-    read_result,
-    scale_intrinsics,
-)
+from curate.intrinsics import IntrinsicsParams, IntrinsicsTask, estimate_video, read_frames, read_result
 from curate.manifest import ManifestRow
 from curate.sampling import assign_shot_splits, assign_splits
 from curate.scenes import DetectParams, ShotTask, Thresholds, detect_video

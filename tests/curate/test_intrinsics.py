@@ -9,27 +9,22 @@ import numpy as np
 import pytest
 
 from curate import colmap
+from curate.camera import K_matrix, check_camera, scale_intrinsics, split_params
 from curate.intrinsics import (
     RESULT,
     WORKSPACE,
     IntrinsicsParams,
     IntrinsicsTask,
-    K_matrix,
-    candidate_windows,
-    check_camera,
     estimate_video,
-    motion_score,
     out_dir,
     read_frames,
     read_result,
     retry_plan,
-    scale_intrinsics,
-    select_windows,
-    split_params,
     task_key,
     with_default_k,
 )
 from curate.util import TMP_MARK, atomic_write_json
+from curate.windows import candidate_windows, motion_score, select_windows
 from tests.synth_room import render_room
 
 DEFAULT_K = (400.0, 400.0, 320.0, 180.0)
