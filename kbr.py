@@ -1,4 +1,9 @@
-"""The ``kbr`` console entry point: mounts ``kbr curate`` (and ``train``/``eval`` once they exist)."""
+"""The ``kbr`` console entry point: mounts ``kbr curate``, ``kbr train`` and ``kbr eval``.
+
+Each package's ``cli`` module keeps its heavy imports inside the commands. When a package's optional
+dependencies are not installed (say, curating without torch), its group is still listed and explains
+which extra to install, so the other groups keep working.
+"""
 
 from __future__ import annotations
 
@@ -9,13 +14,34 @@ import typer
 app = typer.Typer(help="kbr: curate SlowTV/CribsTV, train KBR-style depth models, evaluate them zero-shot.",
                   no_args_is_help=True, add_completion=False)
 
-for _name, _help in (("curate", "build datasets from manifests"), ("train", "train depth models"),
-                     ("eval", "score models zero-shot")):
-    try:  # each package's cli module keeps its heavy imports inside the commands
-        app.add_typer(importlib.import_module(f"{_name}.cli").app, name=_name, help=_help)
+GROUPS = (("curate", "build datasets from manifests"), ("train", "train depth models"),
+          ("eval", "score models zero-shot"))
+
+
+def _missing(name: str, module: str) -> typer.Typer:
+    """A stand-in group for a package whose optional dependencies are missing."""
+    stub = typer.Typer(add_completion=False)
+
+    @stub.callback(invoke_without_command=True, context_settings={"allow_extra_args": True,
+                                                                  "ignore_unknown_options": True})
+    def _explain() -> None:
+        typer.echo(f"error: `kbr {name}` needs the '{name}' extra (missing module {module!r}): "
+                   f"pip install -c constraints.txt -e '.[{name}]'", err=True)
+        raise typer.Exit(2)
+
+    return stub
+
+
+for _name, _help in GROUPS:
+    try:
+        _sub = importlib.import_module(f"{_name}.cli").app
     except ModuleNotFoundError as e:
-        if e.name not in (f"{_name}.cli", _name):
-            raise
+        if e.name in (f"{_name}.cli", _name):
+            continue  # the package has no CLI (yet)
+        if (e.name or "").split(".")[0] in ("curate", "train", "eval"):
+            raise  # our own bug, not a missing extra
+        _sub = _missing(_name, e.name or "?")
+    app.add_typer(_sub, name=_name, help=_help)
 
 
 def main() -> None:
