@@ -18,18 +18,15 @@ GROUPS = (("curate", "build datasets from manifests"), ("train", "train depth mo
           ("eval", "score models zero-shot"))
 
 
-def _missing(name: str, module: str) -> typer.Typer:
-    """A stand-in group for a package whose optional dependencies are missing."""
-    stub = typer.Typer(add_completion=False)
+def _missing(name: str, module: str):
+    """A stand-in command for a package whose optional dependencies are missing: takes any arguments."""
 
-    @stub.callback(invoke_without_command=True, context_settings={"allow_extra_args": True,
-                                                                  "ignore_unknown_options": True})
-    def _explain() -> None:
+    def explain(args: list[str] | None = typer.Argument(None, hidden=True)) -> None:
         typer.echo(f"error: `kbr {name}` needs the '{name}' extra (missing module {module!r}): "
                    f"pip install -c constraints.txt -e '.[{name}]'", err=True)
         raise typer.Exit(2)
 
-    return stub
+    return explain
 
 
 for _name, _help in GROUPS:
@@ -40,7 +37,9 @@ for _name, _help in GROUPS:
             continue  # the package has no CLI (yet)
         if (e.name or "").split(".")[0] in ("curate", "train", "eval"):
             raise  # our own bug, not a missing extra
-        _sub = _missing(_name, e.name or "?")
+        app.command(_name, help=f"{_help} (not installed)", context_settings={
+            "allow_extra_args": True, "ignore_unknown_options": True})(_missing(_name, e.name or "?"))
+        continue
     app.add_typer(_sub, name=_name, help=_help)
 
 

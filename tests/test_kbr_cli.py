@@ -24,10 +24,15 @@ def test_curate_works_without_torch_and_train_says_what_to_install():
 
 
 def test_a_group_without_its_extra_explains_itself():
+    import typer
     from typer.testing import CliRunner
 
     import kbr
 
-    res = CliRunner().invoke(kbr._missing("train", "torch"), ["fit", "--config", "tiny"])
+    app = typer.Typer()
+    app.command("train", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(
+        kbr._missing("train", "torch"))
+    app.command("other")(lambda: None)  # two commands, so `train` is a sub-command as under `kbr`
+    res = CliRunner().invoke(app, ["train", "fit", "--config", "tiny"])
     assert res.exit_code == 2
     assert "`kbr train` needs the 'train' extra (missing module 'torch')" in res.output
