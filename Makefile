@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 JOBS   ?= 2
 ROOT   ?= data
 
-.PHONY: setup demo test dataset cribstv eval bench lint clean-demo
+.PHONY: setup demo test dataset cribstv train eval bench lint clean-demo
 
 setup: $(VENV)/.installed
 
@@ -18,12 +18,18 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 		print('kbr: environment ok, OpenCV', cv2.__version__, 'PySceneDetect', scenedetect.__version__)"
 	touch $@
 
-# The bundled demo: renders three short clips and a tour, and curates them end to end (no network needed).
+# The bundled demo (no network needed): renders three clips and a tour and curates them, scores a table on
+# rendered frames with exact depth, then renders a corridor with depth, curates it and trains `tiny` on it.
 demo: setup
 	$(BIN)/python -m tests.synth demo demo/videos
 	$(BIN)/kbr curate all demo/videos/demo.csv --root demo/data --jobs $(JOBS) --split-gap 10
 	$(BIN)/kbr curate all demo/videos/cribstv_demo.csv --root demo/data --jobs $(JOBS)
 	$(BIN)/python -m eval.demo demo/eval --index demo/data/demo/index/frames.parquet
+	$(BIN)/python -m tests.train.scene demo/videos/corridor
+	$(BIN)/kbr curate all demo/videos/corridor/corridor.csv --root demo/data --trim-s 0 --keep 50 --every 50 \
+		--split-gap 5
+	$(BIN)/kbr train fit --config tiny --data demo/data/corridor --out demo/runs/tiny --max-steps 300 \
+		--set aug.araug=0 --set aug.randaug=0 --set aug.cutout=0
 
 test: setup
 	$(BIN)/ruff check .
@@ -32,6 +38,11 @@ test: setup
 # The real SlowTV: 40 YouTube videos (~1.7M frames at 1280x720, about 200 GB of JPEGs).
 dataset: setup
 	$(BIN)/kbr curate all manifests/slowtv.csv --root $(ROOT) --jobs $(JOBS)
+
+# KBR (ConvNeXt-B + DispNet, learned intrinsics) on the curated SlowTV, plus CribsTV when it is curated.
+train: setup
+	$(BIN)/kbr train fit --config kbr --data $(ROOT)/slowtv \
+		$(if $(wildcard $(ROOT)/cribstv/index/frames.parquet),--data $(ROOT)/cribstv) --out runs/kbr
 
 # CribsTV from your own tour list (manifests/cribstv.csv ships the schema only, see README).
 cribstv: setup
@@ -51,6 +62,7 @@ bench: setup
 	$(BIN)/python bench/scenes.py
 	$(BIN)/python bench/eval_score.py
 	$(BIN)/python bench/colmap.py
+	$(BIN)/python bench/train_step.py --config tiny
 
 lint: setup
 	$(BIN)/ruff check .

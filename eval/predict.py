@@ -73,6 +73,17 @@ def load_torchscript(path: Path, device: str = "cpu") -> Callable:
 register_loader("torchscript", is_torchscript, load_torchscript, first=False)
 
 
+def _register_train_loader() -> None:
+    """Let `kbr train` checkpoints (``last.pt``/``best.pt``) load here, when the train package is installed."""
+    if any(loader.name == "kbr" for loader in LOADERS):
+        return
+    try:
+        from train.export import register_eval_loader
+    except ImportError:  # an eval-only install: TorchScript models still load
+        return
+    register_eval_loader()
+
+
 def load_model(path: Path, device: str = "cpu") -> Callable:
     """Load a model with the first registered loader that recognises ``path``.
 
@@ -83,6 +94,7 @@ def load_model(path: Path, device: str = "cpu") -> Callable:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
+    _register_train_loader()
     for loader in LOADERS:
         if loader.detect(path):
             return loader.load(path, device)

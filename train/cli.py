@@ -1,0 +1,87 @@
+"""``kbr train``: fit KBR-style models from curated datasets.
+
+Exit status: 0 on success, 2 on invalid input (unknown config, bad override, unusable dataset).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(help="Train KBR-style self-supervised depth models on curated datasets.", no_args_is_help=True,
+                  add_completion=False)
+Opt = typer.Option
+
+
+def _fail(msg: str) -> typer.Exit:
+    typer.echo(f"error: {msg}", err=True)
+    return typer.Exit(2)
+
+
+@app.command()
+def fit(
+    config: Annotated[str, Opt("--config", "-c", help="a name in train/configs/ (kbr, kbr_pp, tiny, ...) or a "
+                                                      "YAML path")] = "kbr",
+    data: Annotated[list[Path], Opt("--data", help="curated dataset folder DIR/<dataset> (repeat to mix)")] = ...,
+    out: Annotated[Path, Opt("--out", help="run directory (resumes from its last.pt)")] = ...,
+    max_steps: Annotated[int | None, Opt("--max-steps", min=1, help="stop after N optimizer steps")] = None,
+    device: Annotated[str, Opt("--device", help="cpu, cuda or auto")] = "auto",
+    seed: Annotated[int | None, Opt("--seed", help="run seed (overrides the config's)")] = None,
+    set_: Annotated[list[str] | None, Opt("--set", help="override a config value: KEY=VALUE, e.g. "
+                                                        "optim.lr=2e-4 (repeatable)")] = None,
+    no_resume: Annotated[bool, Opt("--no-resume", help="start over even if OUT/last.pt exists")] = False,
+    no_progress: Annotated[bool, Opt("--no-progress", help="no progress bar")] = False,
+) -> None:
+    """Train: writes OUT/{config.yaml, log.jsonl, last.pt, best.pt}."""
+    from train.config import ConfigError, load_config
+    from train.data import DataError
+
+    if device not in ("cpu", "cuda", "auto"):
+        raise _fail(f"--device {device!r}: choose cpu, cuda or auto")
+    overrides = list(set_ or [])
+    if seed is not None:
+        overrides.append(f"seed={seed}")
+    try:
+        cfg = load_config(config, overrides)
+    except ConfigError as e:
+        raise _fail(str(e)) from None
+    for d in data:
+        if not (d / "index" / "frames.parquet").is_file():
+            raise _fail(f"--data {d}: no index/frames.parquet (pass DIR/<dataset> of a curated dataset)")
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise _fail("--device cuda: no CUDA device")
+    from train.trainer import dist_env
+    from train.trainer import fit as run_fit
+
+    try:
+        summary = run_fit(cfg, data, out, device=device, max_steps=max_steps, resume=not no_resume,
+                          progress=not no_progress)
+    except DataError as e:
+        raise _fail(str(e)) from None
+    if dist_env()[0] == 0:
+        _summary(summary, out)
+
+
+def _summary(s: dict, out: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"kbr train: {out}")
+    for k in ("steps", "epochs", "skipped", "loss", "best", "samples_per_s", "seconds", "resumed", "world_size"):
+        v = s[k]
+        t.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
+    Console().print(t)
+
+
+@app.command("configs")
+def configs() -> None:
+    """List the bundled configs."""
+    from train.config import list_configs
+
+    for name in list_configs():
+        typer.echo(name)

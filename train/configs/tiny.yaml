@@ -1,0 +1,19 @@
+# CPU smoke runs and the learning check: small encoders, 64x96 images, short schedule.
+base: kbr
+data:
+  size: [64, 96]
+  batch_size: 8
+  workers: 2
+  n_per_epoch: {default: 400}
+  val_batches: 4
+model:
+  depth: {encoder: resnet10t, pretrained: false}
+  pose: {encoder: resnet10t, pretrained: false}
+optim:
+  lr: 1.0e-3
+  warmup_steps: 20
+  epochs: 6
+  drop_epoch: 4
+train:
+  log_every: 10
+  ckpt_every: 100
