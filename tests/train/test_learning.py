@@ -5,6 +5,11 @@ constant-depth prediction. This is the slow test of the suite (a few minutes on 
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pyarrow.parquet as pq
 import torch
@@ -20,6 +25,7 @@ from train.config import load_config
 from train.export import load_depth_net
 from train.trainer import fit
 
+REPO = Path(__file__).resolve().parents[2]
 STEPS = 300
 # AR-Aug, RandAugment and CutOut are switched off: at 64x96 and a few hundred steps they only slow learning.
 OVERRIDES = ["data.workers=1", "aug.araug=0", "aug.randaug=0", "aug.cutout=0", "train.ckpt_every=1000"]
@@ -35,7 +41,8 @@ def abs_rel_constant(depth: np.ndarray) -> float:
     return depth_metrics(np.full_like(depth, 1 / np.mean(1 / depth)), depth)["abs_rel"]
 
 
-def test_tiny_learns_depth_on_rendered_corridor(tmp_path):
+def learning_check(tmp_path: Path) -> dict:
+    """Render, curate, train `tiny`, score the held-out frames; returns the two AbsRels and the summary."""
     manifest, scene = write_fixture(tmp_path / "videos", n_frames=300)
     r = CliRunner().invoke(curate_app, ["all", str(manifest), "--root", str(tmp_path / "data"), "--trim-s", "0",
                                         "--keep", "50", "--every", "50", "--split-gap", "5"])
@@ -44,7 +51,6 @@ def test_tiny_learns_depth_on_rendered_corridor(tmp_path):
     torch.manual_seed(0)
     cfg = load_config("tiny", OVERRIDES)
     summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=STEPS, progress=False)
-    assert summary["skipped"] == 0
 
     rows = [x for x in pq.read_table(data / "index" / "frames.parquet").to_pylist() if x["split"] == "val"]
     assert len(rows) >= 10
@@ -55,6 +61,22 @@ def test_tiny_learns_depth_on_rendered_corridor(tmp_path):
                          align_corners=False)[:, 0].numpy()
     trained = float(np.mean([abs_rel_lsqr(p, g) for p, g in zip(pred, gt)]))
     constant = float(np.mean([abs_rel_constant(g) for g in gt]))
-    print(f"learning check: AbsRel (lsqr, %) trained {trained:.2f} vs constant {constant:.2f} "
-          f"after {STEPS} steps in {summary['seconds']:.0f} s")
-    assert trained < 0.8 * constant
+    return {"trained": trained, "constant": constant, "n_val": len(rows), "skipped": summary["skipped"],
+            "seconds": summary["seconds"]}
+
+
+def test_tiny_learns_depth_on_rendered_corridor(tmp_path):
+    # A fresh process, as a user's run is: state left by other tests in this process (thread pools, native
+    # libraries such as COLMAP's) must not decide whether training converges.
+    proc = subprocess.run([sys.executable, "-m", "tests.train.test_learning", str(tmp_path)], cwd=REPO,
+                          capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    print(f"learning check: AbsRel (lsqr, %) trained {res['trained']:.2f} vs constant {res['constant']:.2f} "
+          f"after {STEPS} steps in {res['seconds']:.0f} s")
+    assert res["skipped"] == 0 and res["n_val"] >= 10
+    assert res["trained"] < 0.8 * res["constant"]
+
+
+if __name__ == "__main__":
+    print(json.dumps(learning_check(Path(sys.argv[1]))))

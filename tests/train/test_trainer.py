@@ -100,8 +100,8 @@ def test_export_loader(mini, tmp_path):
     assert y.shape == (1, 1, 48, 64) and (y >= 0.01 - 1e-6).all() and (y <= 10 + 1e-5).all()
     from eval.predict import LOADERS, load_model
 
+    LOADERS[:] = [x for x in LOADERS if x.name != "kbr"]  # an earlier test may have registered it
     try:  # eval finds the train loader by itself
-        assert not any(x.name == "kbr" for x in LOADERS)
         assert load_model(path)(torch.rand(1, 3, 48, 64)).shape == (1, 1, 48, 64)
     finally:
         LOADERS[:] = [x for x in LOADERS if x.name != "kbr"]
