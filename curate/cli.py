@@ -17,6 +17,8 @@ from typing import Annotated
 import typer
 
 from curate.download import FORMAT, DownloadOptions, parse_extractor_args
+from curate.executor import RayOptions, parse_resources
+from curate.limiter import Limits
 from curate.manifest import ManifestError, read_manifest
 
 app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests.", no_args_is_help=True,
@@ -25,9 +27,23 @@ app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests
 Opt = typer.Option
 BASE = {
     "root": (Annotated[Path, Opt("--root", help="data root")], Path("data")),
-    "jobs": (Annotated[int, Opt("--jobs", "-j", min=1, help="videos processed in parallel (processes)")], 1),
+    "jobs": (Annotated[int, Opt("--jobs", "-j", min=1, help="videos processed in parallel (local executor: "
+                                "processes)")], 1),
     "kind": (Annotated[str | None, Opt("--kind", help="slowtv or cribstv; default: cribstv when the manifest's "
                                        "file name starts with 'cribstv', else slowtv")], None),
+}
+EXEC = {
+    "executor": (Annotated[str, Opt("--executor", help="where per-video work runs: local (process pool, --jobs) "
+                                    "or ray (one task per video; pip install 'kbr[ray]')")], "local"),
+    "ray_address": (Annotated[str | None, Opt("--ray-address", help="Ray: connect to this cluster (e.g. auto, "
+                                              "ray://head:10001); default: start a local instance")], None),
+    "ray_cpus": (Annotated[int | None, Opt("--ray-cpus", min=1, help="Ray: CPUs of the local instance "
+                                           "(default: all)")], None),
+    "ray_max_retries": (Annotated[int, Opt("--ray-max-retries", min=0, help="Ray: re-runs of a task whose worker "
+                                           "died")], 3),
+    "ray_resources": (Annotated[list[str] | None, Opt("--ray-resources", help="Ray: per-stage request, e.g. "
+                                                      "colmap:cpus=8,memory_gb=16,gpus=1 (stages: download, "
+                                                      "shots, frames, colmap)")], None),
 }
 FRAMES = {
     "trim_s": (Annotated[float | None, Opt("--trim-s", min=0, help="SlowTV: trim at both ends, s (default 300); "
@@ -84,6 +100,12 @@ DOWNLOAD = {
     "proxy": (Annotated[str | None, Opt("--proxy", help="yt-dlp: proxy URL")], None),
     "extractor_args": (Annotated[list[str] | None, Opt("--extractor-args", help="yt-dlp: KEY:ARG=VAL;ARG=VAL")],
                        None),
+    "videos_per_hour": (Annotated[float, Opt("--videos-per-hour", min=0, help="download starts per hour across "
+                                             "all workers (0: unlimited)")], 0.0),
+    "download_burst": (Annotated[int, Opt("--download-burst", min=1, help="starts allowed at once after an idle "
+                                          "spell")], 1),
+    "max_downloads": (Annotated[int, Opt("--max-concurrent-downloads", min=0, help="downloads at once across all "
+                                         "workers (0: unlimited)")], 4),
 }
 
 
@@ -135,7 +157,20 @@ def _download_options(o: dict) -> DownloadOptions:
                            max_sleep_interval=o.get("max_sleep_interval"), limit_rate=o.get("limit_rate"),
                            socket_timeout=o.get("socket_timeout", d.socket_timeout), cookies=o.get("cookies"),
                            cookies_from_browser=o.get("cookies_from_browser"), proxy=o.get("proxy"),
-                           extractor_args=ext)
+                           extractor_args=ext, limits=Limits(videos_per_hour=o.get("videos_per_hour", 0.0),
+                                                             burst=o.get("download_burst", 1),
+                                                             concurrent=o.get("max_downloads", 4)))
+
+
+def _ray_options(o: dict) -> RayOptions:
+    if o["executor"] not in ("local", "ray"):
+        raise _fail(f"--executor {o['executor']!r}: choose local or ray")
+    try:
+        resources = parse_resources(tuple(o["ray_resources"] or ()))
+    except ValueError as e:
+        raise _fail(str(e)) from None
+    return RayOptions(address=o["ray_address"], num_cpus=o["ray_cpus"], max_retries=o["ray_max_retries"],
+                      resources=resources)
 
 
 def _config(manifest: Path, o: dict):
@@ -144,7 +179,7 @@ def _config(manifest: Path, o: dict):
     from curate.pipeline import CurateConfig
     from curate.scenes import DetectParams, Thresholds
 
-    o = {**{k: v for g in (BASE, FRAMES, SHOTS, COLMAP) for k, (_, v) in g.items()}, **o}
+    o = {**{k: v for g in (BASE, EXEC, FRAMES, SHOTS, COLMAP) for k, (_, v) in g.items()}, **o}
     kind = o["kind"] or ("cribstv" if manifest.stem.lower().startswith("cribstv") else "slowtv")
     if kind not in ("slowtv", "cribstv"):
         raise _fail(f"--kind {kind!r}: choose slowtv or cribstv")
@@ -172,10 +207,11 @@ def _config(manifest: Path, o: dict):
                               blur_var=o["blur_var"]),
         rejects=rejects if rejects.is_file() else None, shot_train_frac=o["shot_train_frac"],
         intrinsics=IntrinsicsParams(n_frames=o["colmap_frames"], min_frames=min(30, o["colmap_frames"])),
-        keep_workspace=o["keep_workspace"])
+        keep_workspace=o["keep_workspace"], executor=o["executor"], ray=_ray_options(o))
 
 
 def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
+    from curate.executor import ExecutorError
     from curate.pipeline import console, run
     from curate.report import print_summary, stats, write_report
 
@@ -188,6 +224,8 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
         for line in e.problems:
             typer.echo(f"error: {line}", err=True)
         raise typer.Exit(2) from None
+    except ExecutorError as e:
+        raise _fail(str(e)) from None
     s = stats(videos, frames, float(cfg.fps), scenes)
     write_report(s, cfg.data_dir)
     print_summary(s, cfg.dataset, console)
@@ -195,35 +233,35 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
 
 
 @app.command("all")
-@_with(BASE, FRAMES, SHOTS, COLMAP, DOWNLOAD)
+@_with(BASE, EXEC, FRAMES, SHOTS, COLMAP, DOWNLOAD)
 def all_(manifest: Path, opts: dict) -> None:
     """Download -> [shots, CribsTV] -> frames -> [intrinsics, --colmap] -> index: ROOT/<dataset>/index/*.parquet."""
     _run(manifest, opts, ("download", "scenes", "frames") + (("intrinsics",) if opts["colmap"] else ()))
 
 
 @app.command()
-@_with(BASE, DOWNLOAD)
+@_with(BASE, EXEC, DOWNLOAD)
 def download(manifest: Path, opts: dict) -> None:
     """Download (or verify local files) only, then refresh the index."""
     _run(manifest, opts, ("download",))
 
 
 @app.command()
-@_with(BASE, FRAMES, SHOTS)
+@_with(BASE, EXEC, FRAMES, SHOTS)
 def scenes(manifest: Path, opts: dict) -> None:
     """CribsTV: detect and measure the shots of every downloaded video, then refresh the index."""
     _run(manifest, opts, ("scenes",))
 
 
 @app.command()
-@_with(BASE, FRAMES, SHOTS)
+@_with(BASE, EXEC, FRAMES, SHOTS)
 def frames(manifest: Path, opts: dict) -> None:
     """Extract frames of every downloaded video, then refresh the index."""
     _run(manifest, opts, ("frames",))
 
 
 @app.command()
-@_with(BASE, FRAMES, SHOTS, COLMAP)
+@_with(BASE, EXEC, FRAMES, SHOTS, COLMAP)
 def intrinsics(manifest: Path, opts: dict) -> None:
     """Estimate each extracted video's camera intrinsics with COLMAP (pycolmap), then refresh the index.
 

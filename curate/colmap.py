@@ -93,7 +93,12 @@ def available() -> str | None:
 
 
 def has_gpu() -> bool:
-    """True when the installed pycolmap is a CUDA build (SIFT and matching then run on the GPU)."""
+    """True when the installed pycolmap is a CUDA build and a GPU is visible (SIFT and matching then run on it).
+
+    An empty ``CUDA_VISIBLE_DEVICES`` (how Ray hides GPUs from a task that asked for none) means no GPU.
+    """
+    if os.environ.get("CUDA_VISIBLE_DEVICES", None) == "":
+        return False
     return bool(getattr(_pycolmap(), "has_cuda", False))
 
 

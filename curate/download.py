@@ -9,12 +9,15 @@ are moved into place only when complete and probed.
 
 from __future__ import annotations
 
+import os
 import random
 import shutil
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from curate.limiter import Limits, slot
 from curate.manifest import ManifestRow
 from curate.status import LONG_BACKOFF, OK, classify, is_permanent
 from curate.util import atomic_write_json, file_stamp, read_json, sha256_file
@@ -45,13 +48,21 @@ class DownloadOptions:
     cookies_from_browser: str | None = None
     proxy: str | None = None
     extractor_args: tuple[str, ...] = field(default_factory=tuple)  # "youtube:player_client=web,android"
+    limits: Limits = field(default_factory=Limits)  # the budget shared by every worker (`curate.limiter`)
 
 
 @dataclass(frozen=True)
 class DownloadTask:
+    """One row to fetch. `limiter` is the run's shared `curate.limiter` object (None: no limit)."""
+
     row: ManifestRow
     videos_dir: Path
     options: DownloadOptions
+    limiter: object | None = None
+
+    @property
+    def video_id(self) -> str:
+        return self.row.video_id
 
 
 def parse_extractor_args(items: tuple[str, ...]) -> dict[str, dict[str, list[str]]]:
@@ -212,14 +223,18 @@ def _download(task: DownloadTask, prev: dict) -> dict:
            "attempts": prev.get("attempts", 0)}
     for n in range(opts.retries + 1):
         rec["attempts"] += 1
-        status, error, facts = _attempt(row, opts, work)
+        with slot(task.limiter, f"{row.video_id}:{n}:{os.getpid()}:{uuid.uuid4().hex[:8]}"):
+            status, error, facts = _attempt(row, opts, work)
         if status == OK:
             break
         rec.update(status=status, error=error)
+        delay = _backoff(n, status, opts)
+        if status in LONG_BACKOFF and task.limiter is not None:
+            task.limiter.pause(delay)  # the egress IP is flagged: every worker waits, not just this one
         if is_permanent(status) or n == opts.retries:
             shutil.rmtree(work, ignore_errors=True) if is_permanent(status) else None
             return rec
-        time.sleep(_backoff(n, status, opts))
+        time.sleep(delay)
     file = task.videos_dir / f"{row.video_id}{facts['file'].suffix}"
     facts["file"].replace(file)
     if facts["info_json"].is_file():

@@ -8,10 +8,8 @@ and a killed run resumes where it stopped.
 from __future__ import annotations
 
 import json
-import os
 import sys
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -24,6 +22,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from curate.camera import DISTORTION, scale_intrinsics
 from curate.contact import write_html, write_png
 from curate.download import DownloadOptions, DownloadTask, fetch_video, invalidate
+from curate.executor import RayOptions, make_executor
 from curate.frames import DONE, PART, FrameParams, FrameTask, extract_video
 from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_table
 from curate.intrinsics import IntrinsicsParams, IntrinsicsTask, estimate_video, read_frames, read_result
@@ -31,7 +30,7 @@ from curate.manifest import ManifestRow
 from curate.sampling import assign_shot_splits, assign_splits
 from curate.scenes import DetectParams, ShotTask, Thresholds, detect_video
 from curate.shots import decide, kept_bounds, read_rejects, unknown_rejects
-from curate.status import OK
+from curate.status import LOST, OK
 from curate.util import atomic_write_json, read_json, sweep_tmp
 
 console = Console(stderr=True)
@@ -67,6 +66,8 @@ class CurateConfig:
     shot_train_frac: float = 0.95
     intrinsics: IntrinsicsParams = field(default_factory=IntrinsicsParams)
     keep_workspace: bool = False
+    executor: str = "local"  # or "ray" (`curate.executor`); jobs applies to local only
+    ray: RayOptions = field(default_factory=RayOptions)
 
     @property
     def data_dir(self) -> Path:
@@ -135,8 +136,8 @@ def plans(rows: list[ManifestRow], cfg: CurateConfig, warn: bool = False) -> lis
     return out
 
 
-def run_pool(fn: Callable[[object], dict], tasks: list, jobs: int, label: str) -> list[dict]:
-    """Run `fn` over `tasks` (in-process for jobs=1, else a process pool) under a progress bar.
+def run_pool(fn: Callable[[object], dict], tasks: list, ex, label: str) -> list[dict]:
+    """Run `fn` over `tasks` on executor `ex` under a progress bar that advances as each task finishes.
 
     Returns the results in task order.
     """
@@ -145,16 +146,9 @@ def run_pool(fn: Callable[[object], dict], tasks: list, jobs: int, label: str) -
                TextColumn("{task.description}"))
     with Progress(*columns, console=console, transient=False, disable=not tasks) as bar:
         job = bar.add_task("", total=len(tasks))
-        if jobs <= 1 or len(tasks) <= 1:
-            for i, task in enumerate(tasks):
-                results[i] = fn(task)
-                bar.update(job, advance=1, description=_describe(results[i]))
-        else:
-            with ProcessPoolExecutor(max_workers=jobs) as pool:
-                futures = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
-                for fut in as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    bar.update(job, advance=1, description=_describe(results[futures[fut]]))
+        for i, res in ex.map(fn, tasks, label):
+            results[i] = res
+            bar.update(job, advance=1, description=_describe(res))
     return results  # type: ignore[return-value]
 
 
@@ -162,32 +156,52 @@ def _describe(result: dict) -> str:
     return f"{result['video_id']}: {result['status']}"
 
 
-def download_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
+def download_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]:
+    """Fetch every row; all workers share the executor's download limiter."""
     cfg.videos_dir.mkdir(parents=True, exist_ok=True)
-    tasks = [DownloadTask(row, cfg.videos_dir, cfg.download) for row in rows]
-    return run_pool(fetch_video, tasks, cfg.jobs, "download")
+    limiter = ex.limiter() if any(row.url for row in rows) else None
+    tasks = [DownloadTask(row, cfg.videos_dir, cfg.download, limiter) for row in rows]
+    results = run_pool(fetch_video, tasks, ex, "download")
+    for task, res in zip(tasks, results):
+        rec_path = cfg.videos_dir / f"{task.video_id}.json"
+        prev = read_json(rec_path) or {}
+        if res["status"] == LOST and prev.get("status") != OK:  # retried by the next run, like any transient
+            atomic_write_json(rec_path, {**prev, "video_id": task.video_id, "status": LOST, "error": res["error"]})
+    return results
 
 
-def scenes_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
+def scenes_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]:
     """CribsTV: detect and measure the shots of every downloaded video."""
     tasks = []
     for row in rows:
         rec = read_json(cfg.videos_dir / f"{row.video_id}.json") or {}
         if rec.get("status") == OK:
             tasks.append(cfg.shot_task(row, rec))
-    return _run_decoding(detect_video, tasks, cfg, "shots")
+    results = _run_decoding(detect_video, tasks, cfg, ex, "shots")
+    for task, res in zip(tasks, results):
+        if res["status"] == LOST:  # detect_video redoes it next run
+            atomic_write_json(task.out, {"key": task.params.key(), "status": LOST, "error": res["error"], "shots": []})
+    return results
 
 
-def frames_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
+def frames_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]:
     """Extract frames for every row that can be (downloaded, and for CribsTV with detected shots)."""
     todo = [FrameTask(p.row.video_id, cfg.videos_dir / p.rec["file"], cfg.root,
                       cfg.data_dir / "frames" / p.row.video_id, p.params, cfg.seek, cfg.min_seek_gap_s,
                       cfg.encode_threads) for p in plans(rows, cfg) if p.params is not None]
-    return _run_decoding(extract_video, todo, cfg, "frames")
+    results = _run_decoding(extract_video, todo, cfg, ex, "frames")
+    for task, res in zip(todo, results):
+        if res["status"] == LOST:  # extract_video redoes it next run; the index shows why it is missing
+            atomic_write_json(task.out_dir / DONE, {"key": task.params.key(), "status": LOST, "error": res["error"],
+                                                    "n_frames": 0})
+    return results
 
 
-def intrinsics_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
-    """COLMAP intrinsics for every video whose frames are extracted with the current parameters."""
+def intrinsics_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]:
+    """COLMAP intrinsics for every video whose frames are extracted with the current parameters.
+
+    A lost worker stores nothing: the video keeps its default K and is tried again by the next run.
+    """
     tasks = []
     for p in plans(rows, cfg):
         done = read_json(cfg.data_dir / "frames" / p.row.video_id / DONE)
@@ -197,13 +211,13 @@ def intrinsics_stage(rows: list[ManifestRow], cfg: CurateConfig) -> list[dict]:
         fallback = default_k(cfg, width, height)
         tasks.append(IntrinsicsTask(p.row.video_id, cfg.root, cfg.dataset, tuple(frames), width, height,
                                     fallback[:4] if fallback[4] else None, cfg.intrinsics, cfg.keep_workspace,
-                                    threads=max(1, (os.cpu_count() or 1) // max(1, cfg.jobs))))
-    return run_pool(estimate_video, tasks, cfg.jobs, "colmap")
+                                    threads=ex.threads("colmap")))
+    return run_pool(estimate_video, tasks, ex, "colmap")
 
 
-def _run_decoding(fn: Callable[[object], dict], tasks: list, cfg: CurateConfig, label: str) -> list[dict]:
+def _run_decoding(fn: Callable[[object], dict], tasks: list, cfg: CurateConfig, ex, label: str) -> list[dict]:
     """A stage that decodes videos: a file found corrupt there is invalidated so the next run fetches it again."""
-    results = run_pool(fn, tasks, cfg.jobs, label)
+    results = run_pool(fn, tasks, ex, label)
     for res in results:
         if res["status"] == "corrupt":
             invalidate(cfg.videos_dir, res["video_id"], res["status"], res["error"])
@@ -329,18 +343,22 @@ def config_dict(cfg: CurateConfig) -> dict:
     return json.loads(json.dumps(d, default=str))
 
 
+STAGES = {"download": download_stage, "scenes": scenes_stage, "frames": frames_stage,
+          "intrinsics": intrinsics_stage}
+
+
 def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str]) -> tuple[pa.Table, pa.Table,
                                                                                   pa.Table | None]:
     """Run the named stages in pipeline order, then always rebuild the index (it is cheap)."""
     stages = set(stages)
     for folder in (cfg.videos_dir, index_dir(cfg.root, cfg.dataset), cfg.data_dir / "report"):
         sweep_tmp(folder)  # leftovers of a killed run; frame folders are swept per video
-    if "download" in stages:
-        download_stage(rows, cfg)
-    if "scenes" in stages and cfg.kind == "cribstv":
-        scenes_stage(rows, cfg)
-    if "frames" in stages:
-        frames_stage(rows, cfg)
-    if "intrinsics" in stages:
-        intrinsics_stage(rows, cfg)
+    work = [s for s in STAGES if s in stages and (s != "scenes" or cfg.kind == "cribstv")]
+    if work:
+        ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits)
+        try:
+            for stage in work:
+                STAGES[stage](rows, cfg, ex)
+        finally:
+            ex.close()
     return index_stage(rows, cfg)

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from curate.sampling import Tick, shot_ticks
+from curate.status import LOST
 from curate.util import atomic_write_json, read_json
 
 ANALYSIS_WIDTH = 320
@@ -194,7 +195,7 @@ def detect_video(task: ShotTask) -> dict:
 
     key = task.params.key()
     done = read_json(task.out)
-    if done and done.get("key") == key and done["status"] != "shot_error":  # unexplained errors are retried
+    if done and done.get("key") == key and done["status"] not in ("shot_error", LOST):  # unexplained: retried
         return {"video_id": task.video_id, "status": done["status"], "error": done["error"], "cached": True}
     result = {"video_id": task.video_id, "status": "ok", "error": None, "key": key, "params": asdict(task.params)}
     try:

@@ -8,10 +8,11 @@ from __future__ import annotations
 import re
 
 OK = "ok"
+LOST = "worker_lost"  # the worker process died (killed, out of memory) more often than the executor retries
 PERMANENT = frozenset({"unavailable", "private", "removed", "not_found", "format_missing", "age_restricted",
                        "geo_blocked", "too_short", "no_shots", "live"})
 TRANSIENT = frozenset({"rate_limited", "bot_check", "http_error", "timeout", "corrupt", "download_error",
-                       "missing_file", "io_error", "shot_error", "not_detected", "not_extracted", "stale"})
+                       "missing_file", "io_error", "shot_error", "not_detected", "not_extracted", "stale", LOST})
 LONG_BACKOFF = frozenset({"rate_limited", "bot_check"})
 
 # First match wins: the specific YouTube phrasings before the generic HTTP ones.

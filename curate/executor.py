@@ -1,0 +1,262 @@
+"""Where the per-video work runs: ``local`` (this machine: in-process or a process pool) or ``ray``.
+
+Both executors take the same worker functions and tasks and yield ``(task index, result dict)`` as
+tasks finish, so the progress bar and the summary stay live and the stages never know which one ran
+them. A worker that dies (killed, out of memory) becomes a ``worker_lost`` status row once its retries
+are spent; it never stops the run.
+
+On Ray each video is one task with its stage's resource request (`STAGE_RESOURCES`, clamped to the
+largest node so a request never waits for a machine that does not exist), ``max_retries`` for worker
+deaths, and the download limiter lives in one actor. Every node must see the data root at the same
+path (a shared filesystem): workers write there by temporary name and rename, exactly as locally.
+This module is the only one that imports ray.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from multiprocessing.managers import BaseManager
+
+from curate.limiter import Limits, LockedLimiter
+from curate.status import LOST
+
+GiB = 1 << 30
+
+
+class ExecutorError(RuntimeError):
+    """The executor cannot start (Ray missing, cluster unreachable): the run has not begun."""
+
+
+@dataclass(frozen=True)
+class Resources:
+    """One task's request on Ray. ``gpus="auto"``: one GPU when pycolmap has CUDA and the cluster has GPUs."""
+
+    cpus: float = 1.0
+    memory_gb: float = 0.0
+    gpus: float | str = 0.0
+
+
+STAGE_RESOURCES = {
+    "download": Resources(cpus=0.5, memory_gb=0.5),
+    "shots": Resources(cpus=1, memory_gb=2),
+    "frames": Resources(cpus=1, memory_gb=2),
+    "colmap": Resources(cpus=4, memory_gb=8, gpus="auto"),
+}
+
+
+@dataclass(frozen=True)
+class RayOptions:
+    address: str | None = None  # an existing cluster ("auto", "ray://host:10001"); None starts a local instance
+    num_cpus: int | None = None  # size of the local instance (None: every core)
+    max_retries: int = 3  # re-runs of a task whose worker died
+    resources: tuple[tuple[str, Resources], ...] = ()  # per-stage overrides of STAGE_RESOURCES
+
+
+def parse_resources(items: tuple[str, ...]) -> tuple[tuple[str, Resources], ...]:
+    """``STAGE:cpus=2,memory_gb=4,gpus=1`` overrides, merged over the stage's defaults."""
+    out = []
+    for item in items:
+        stage, sep, rest = item.partition(":")
+        if not sep or stage not in STAGE_RESOURCES:
+            raise ValueError(f"--ray-resources {item!r}: expected STAGE:KEY=VALUE[,KEY=VALUE] with STAGE one of "
+                             f"{', '.join(STAGE_RESOURCES)}")
+        values: dict[str, float | str] = {}
+        for pair in filter(None, rest.split(",")):
+            key, eq, value = pair.partition("=")
+            if not eq or key not in ("cpus", "memory_gb", "gpus"):
+                raise ValueError(f"--ray-resources {item!r}: {pair!r} is not cpus=, memory_gb= or gpus=")
+            try:
+                values[key] = "auto" if key == "gpus" and value == "auto" else float(value)
+            except ValueError:
+                raise ValueError(f"--ray-resources {item!r}: {value!r} is not a number") from None
+            if values[key] != "auto" and values[key] < 0:
+                raise ValueError(f"--ray-resources {item!r}: {key} must not be negative")
+        out.append((stage, replace(STAGE_RESOURCES[stage], **values)))
+    return tuple(out)
+
+
+def task_id(task) -> str:
+    return getattr(task, "video_id", None) or task.row.video_id
+
+
+def lost_row(task, error: str) -> dict:
+    return {"video_id": task_id(task), "status": LOST, "error": error.strip().splitlines()[0][:500] if error.strip()
+            else "worker lost", "cached": False}
+
+
+class _Manager(BaseManager):
+    pass
+
+
+_Manager.register("Limiter", LockedLimiter)
+
+
+class LocalExecutor:
+    """``jobs`` processes on this machine (jobs=1: in this process)."""
+
+    name = "local"
+
+    def __init__(self, jobs: int = 1, limits: Limits | None = None) -> None:
+        self.jobs = jobs
+        self.limits = limits or Limits()
+        self._manager: _Manager | None = None
+        self._limiter = None
+
+    def threads(self, stage: str) -> int:
+        """Native threads one task of `stage` may use: the machine shared among the jobs."""
+        return max(1, (os.cpu_count() or 1) // max(1, self.jobs))
+
+    def limiter(self):
+        """The download limiter every worker of this run shares."""
+        if self._limiter is None:
+            if self.jobs <= 1:
+                self._limiter = LockedLimiter(self.limits)
+            else:
+                self._manager = _Manager()
+                self._manager.start()
+                self._limiter = self._manager.Limiter(self.limits)
+        return self._limiter
+
+    def map(self, fn: Callable[[object], dict], tasks: list, stage: str) -> Iterator[tuple[int, dict]]:
+        if self.jobs <= 1 or len(tasks) <= 1:
+            for i, task in enumerate(tasks):
+                yield i, fn(task)
+            return
+        with ProcessPoolExecutor(max_workers=self.jobs) as pool:
+            futures = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
+            for fut in as_completed(futures):
+                i = futures[fut]
+                try:
+                    yield i, fut.result()
+                except Exception as e:  # a worker process died (BrokenProcessPool) or fn raised
+                    yield i, lost_row(tasks[i], f"{type(e).__name__}: {e}")
+
+    def close(self) -> None:
+        if self._manager is not None:
+            self._manager.shutdown()
+            self._manager, self._limiter = None, None
+
+
+class RayLimiter:
+    """The limiter actor seen through the `LockedLimiter` methods; picklable into tasks."""
+
+    def __init__(self, actor) -> None:
+        self.actor = actor
+
+    def _call(self, method: str, *args):
+        import ray
+
+        return ray.get(getattr(self.actor, method).remote(*args))
+
+    def try_acquire(self, holder: str) -> float:
+        return self._call("try_acquire", holder)
+
+    def renew(self, holder: str) -> bool:
+        return self._call("renew", holder)
+
+    def release(self, holder: str) -> None:
+        self._call("release", holder)
+
+    def pause(self, seconds: float) -> None:
+        self._call("pause", seconds)
+
+    def renew_every(self) -> float:
+        return self._call("renew_every")
+
+    def stats(self) -> dict:
+        return self._call("stats")
+
+
+class RayExecutor:
+    """One Ray task per video; connects to `options.address` or starts a local instance."""
+
+    name = "ray"
+
+    def __init__(self, options: RayOptions, limits: Limits | None = None, colmap_cuda: bool = False) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise ExecutorError("--executor ray needs Ray: pip install 'kbr[ray]'") from None
+        self.options = options
+        self.limits = limits or Limits()
+        self._owned = not ray.is_initialized()
+        if self._owned:
+            kwargs = {"address": options.address} if options.address else {
+                "num_cpus": options.num_cpus, "include_dashboard": False}
+            try:
+                ray.init(**kwargs, log_to_driver=False, logging_level="warning", configure_logging=True)
+            except Exception as e:  # ConnectionError, a version mismatch with the cluster, ...
+                raise ExecutorError(f"--executor ray: cannot start or reach Ray ({options.address or 'local'}): "
+                                    f"{type(e).__name__}: {e}".splitlines()[0]) from None
+        self.overrides = dict(options.resources)
+        nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+        self.largest = {k: max((n.get(k, 0.0) for n in nodes), default=0.0) for k in ("CPU", "memory", "GPU")}
+        self.colmap_cuda = colmap_cuda
+        self._remote: dict[Callable, object] = {}
+        self._limiter = None
+        self.clamped: list[str] = []  # requests cut down to the largest node, for the closing message
+
+    def request(self, stage: str) -> dict:
+        """Ray task options for one task of `stage`."""
+        want = self.overrides.get(stage, STAGE_RESOURCES.get(stage, Resources()))
+        gpus = (1.0 if self.colmap_cuda else 0.0) if want.gpus == "auto" else float(want.gpus)
+        got = {"num_cpus": min(want.cpus, self.largest["CPU"]) if self.largest["CPU"] else want.cpus,
+               "memory": min(want.memory_gb * GiB, self.largest["memory"]) if want.memory_gb else 0,
+               "num_gpus": min(gpus, self.largest["GPU"])}
+        if got["num_cpus"] < want.cpus or (want.memory_gb and got["memory"] < want.memory_gb * GiB) or (
+                got["num_gpus"] < gpus and want.gpus != "auto"):
+            self.clamped.append(f"{stage}: asked {want}, the largest node has {self.largest}")
+        return {**got, "memory": int(got["memory"]), "max_retries": self.options.max_retries,
+                "retry_exceptions": False}
+
+    def threads(self, stage: str) -> int:
+        return max(1, int(self.request(stage)["num_cpus"]))
+
+    def limiter(self) -> RayLimiter:
+        import ray
+
+        if self._limiter is None:
+            actor = ray.remote(LockedLimiter).options(num_cpus=0, max_restarts=-1)
+            self._limiter = RayLimiter(actor.remote(self.limits))
+        return self._limiter
+
+    def map(self, fn: Callable[[object], dict], tasks: list, stage: str) -> Iterator[tuple[int, dict]]:
+        import ray
+
+        if fn not in self._remote:
+            self._remote[fn] = ray.remote(fn)
+        opts = self.request(stage)
+        refs = {self._remote[fn].options(**opts, name=f"{stage}:{task_id(t)}").remote(t): i
+                for i, t in enumerate(tasks)}
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                i = refs[ref]
+                try:
+                    yield i, ray.get(ref)
+                except ray.exceptions.RayError as e:  # the worker died more often than max_retries, or fn raised
+                    yield i, lost_row(tasks[i], f"{type(e).__name__}: {e}")
+
+    def close(self) -> None:
+        import ray
+
+        if self._limiter is not None:
+            ray.kill(self._limiter.actor)
+            self._limiter = None
+        if self._owned and ray.is_initialized():
+            ray.shutdown()
+
+
+def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits):
+    """The executor a run asked for (``local`` or ``ray``)."""
+    if kind == "local":
+        return LocalExecutor(jobs, limits)
+    if kind == "ray":
+        from curate import colmap
+
+        return RayExecutor(ray_options, limits, colmap_cuda=bool(colmap.available()) and colmap.has_gpu())
+    raise ExecutorError(f"--executor {kind!r}: choose local or ray")
