@@ -162,12 +162,21 @@ def download_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]
     limiter = ex.limiter() if any(row.url for row in rows) else None
     tasks = [DownloadTask(row, cfg.videos_dir, cfg.download, limiter) for row in rows]
     results = run_pool(fetch_video, tasks, ex, "download")
+    if limiter is not None:
+        atomic_write_json(cfg.data_dir / "report" / "downloads.json", download_report(limiter.stats(), cfg))
     for task, res in zip(tasks, results):
         rec_path = cfg.videos_dir / f"{task.video_id}.json"
         prev = read_json(rec_path) or {}
         if res["status"] == LOST and prev.get("status") != OK:  # retried by the next run, like any transient
             atomic_write_json(rec_path, {**prev, "video_id": task.video_id, "status": LOST, "error": res["error"]})
     return results
+
+
+def download_report(stats: dict, cfg: CurateConfig) -> dict:
+    """What the shared limiter saw this run: every download start (s after the first) and the budget."""
+    starts = sorted(stats["starts"])
+    return {"limits": asdict(cfg.download.limits), "executor": cfg.executor, "n_starts": len(starts),
+            "starts_s": [round(t - starts[0], 4) for t in starts]}
 
 
 def scenes_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]:

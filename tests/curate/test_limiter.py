@@ -1,0 +1,142 @@
+"""The shared download limiter: budget per window, concurrent slots, lost leases, global pauses."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+
+from curate.limiter import DownloadLimiter, Limits, LockedLimiter, slot
+from tests.conftest import write_manifest
+from tests.curate.test_pipeline import curate, tables, url_rows
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def max_in_window(starts: list[float], window: float) -> int:
+    """The most starts inside any half-open interval [t, t + window)."""
+    starts = sorted(starts)
+    return max(sum(1 for u in starts[i:] if u < t + window) for i, t in enumerate(starts))
+
+
+def simulate(limiter: DownloadLimiter, clock: Clock, workers: int, duration_s: float, hold_s: float) -> list[float]:
+    """`workers` workers that each ask, sleep as told, hold a slot for `hold_s`, release, and ask again."""
+    next_ask = dict.fromkeys(range(workers), clock.t)
+    holding: dict[int, tuple[str, float]] = {}
+    n = 0
+    while clock.t < 1000.0 + duration_s:
+        clock.t = min([*next_ask.values(), *(end for _, end in holding.values())])
+        for w, (holder, end) in list(holding.items()):
+            if end <= clock.t:
+                limiter.release(holder)
+                del holding[w]
+                next_ask[w] = clock.t
+        for w, at in list(next_ask.items()):
+            if at <= clock.t:
+                n += 1
+                wait = limiter.try_acquire(f"w{w}-{n}")
+                if wait == 0:
+                    holding[w] = (f"w{w}-{n}", clock.t + hold_s)
+                    del next_ask[w]
+                else:
+                    next_ask[w] = clock.t + wait
+    return limiter.stats()["starts"]
+
+
+@pytest.mark.parametrize("workers", [1, 4, 16])
+def test_budget_per_minute_holds_for_any_number_of_workers(workers):
+    clock = Clock()
+    limiter = DownloadLimiter(Limits(videos_per_hour=10 * 60, burst=1, concurrent=0), clock)  # 10 per minute
+    starts = simulate(limiter, clock, workers, duration_s=600, hold_s=2.0)
+    assert max_in_window(starts, 60.0) <= 10
+    assert len(starts) >= 99  # and the budget is used, not starved: 10/min over 10 min
+    if workers == 1:
+        assert len(starts) <= 101
+
+
+def test_burst_and_concurrency():
+    clock = Clock()
+    limiter = DownloadLimiter(Limits(videos_per_hour=60, burst=3, concurrent=2), clock)
+    starts = simulate(limiter, clock, workers=8, duration_s=3600, hold_s=5.0)
+    # any window of T seconds: at most burst + rate * T starts
+    for window in (1.0, 60.0, 600.0):
+        assert max_in_window(starts, window) <= 3 + window / 60
+    assert max_in_window(starts, 5.0) <= 2  # two slots, each held 5 s
+
+
+def test_a_lost_holder_gives_its_slot_back_after_the_lease():
+    clock = Clock()
+    limiter = DownloadLimiter(Limits(concurrent=1, lease_s=60), clock)
+    assert limiter.try_acquire("killed") == 0.0
+    assert limiter.try_acquire("other") > 0
+    clock.t += 30
+    assert limiter.renew("killed")  # a live holder keeps its slot by renewing
+    clock.t += 59
+    assert limiter.try_acquire("other") > 0
+    clock.t += 2  # no renewal for 61 s: the holder is presumed dead
+    assert not limiter.renew("killed")
+    assert limiter.try_acquire("other") == 0.0
+
+
+def test_pause_stops_every_worker():
+    clock = Clock()
+    limiter = DownloadLimiter(Limits(concurrent=0), clock)
+    limiter.pause(600)
+    assert limiter.try_acquire("a") == pytest.approx(600)
+    limiter.pause(10)  # never shortens a running pause
+    clock.t += 599
+    assert limiter.try_acquire("a") == pytest.approx(1)
+    clock.t += 1
+    assert limiter.try_acquire("a") == 0.0
+
+
+def test_bad_limits_are_refused():
+    for bad in ({"videos_per_hour": -1}, {"burst": 0}, {"concurrent": -1}, {"lease_s": 0}):
+        with pytest.raises(ValueError):
+            Limits(**bad)
+
+
+def test_slot_with_threads_never_exceeds_concurrency():
+    limiter = LockedLimiter(Limits(concurrent=2))
+    live, peak, lock = [0], [0], threading.Lock()
+
+    def work(i: int) -> None:
+        with slot(limiter, f"t{i}", max_sleep_s=0.01):
+            with lock:
+                live[0] += 1
+                peak[0] = max(peak[0], live[0])
+            time.sleep(0.05)
+            with lock:
+                live[0] -= 1
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert peak[0] == 2 and limiter.stats()["holding"] == 0 and len(limiter.stats()["starts"]) == 6
+
+
+def test_process_pool_downloads_share_one_budget(tmp_path, server, videos):
+    """--jobs 3 with 4 videos, a budget of 2 starts per second: the starts the shared limiter granted obey it."""
+    names = {f"c{i}": name for i, name in enumerate(["v25.mp4", "v30.mp4", "v25.mp4", "v30.mp4"])}
+    manifest = write_manifest(tmp_path / "lim.csv", url_rows(server, names))
+    res = curate("download", manifest, "--root", tmp_path / "d", "--jobs", "3", "--videos-per-hour", "7200",
+                 "--max-concurrent-downloads", "0", "--retries", "0")
+    assert res.exit_code == 1, res.output  # downloaded, frames not extracted yet
+    vt, _ = tables(tmp_path / "d", "lim")
+    assert vt.column("status").to_pylist() == ["not_extracted"] * 4
+    report = json.loads((tmp_path / "d" / "lim" / "report" / "downloads.json").read_text())
+    assert report["n_starts"] == 4 and report["limits"]["videos_per_hour"] == 7200
+    starts = report["starts_s"]
+    for window in (0.5, 1.0, 1.5):
+        assert max_in_window(starts, window) <= 1 + 2 * window + 1e-6
+    assert starts[-1] >= 1.5 - 1e-3  # 4 starts at 2/s with a burst of 1 take at least 1.5 s
