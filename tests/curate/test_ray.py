@@ -1,0 +1,195 @@
+"""--executor ray on a local Ray instance (2 CPUs): the same index as the local executor, worker deaths
+retried or reported, a killed driver resumed, and the shared download budget held across Ray workers.
+
+Ray runs in a child process (`python -m curate ... --executor ray`), the way a user runs it; the local
+reference runs in this process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import write_manifest
+from tests.curate.test_limiter import max_in_window
+from tests.curate.test_pipeline import FAST, REPO, curate, tables, url_rows
+from tests.synth import Shot, render_tour, render_video
+
+pytest.importorskip("ray")
+
+RAY = ["--executor", "ray", "--ray-cpus", "2"]
+
+
+def ray_curate(*args, check: bool = True) -> subprocess.CompletedProcess:
+    res = subprocess.run([sys.executable, "-m", "curate", *map(str, args)], cwd=REPO, capture_output=True,
+                         text=True, timeout=600)
+    assert not check or res.returncode in (0, 1), res.stderr[-3000:]
+    return res
+
+
+def same_index(root_a: Path, root_b: Path, dataset: str, names=("videos", "frames")) -> None:
+    """The Parquet tables under two roots are equal, up to the root itself inside error texts."""
+    import pyarrow.parquet as pq
+
+    for name in names:
+        a = pq.read_table(root_a / dataset / "index" / f"{name}.parquet")
+        b = pq.read_table(root_b / dataset / "index" / f"{name}.parquet")
+        assert a.schema.equals(b.schema) and a.num_rows == b.num_rows, name
+        if not a.equals(b):
+            rows_a = [json.dumps(r, default=str).replace(str(root_a), "<root>") for r in a.to_pylist()]
+            rows_b = [json.dumps(r, default=str).replace(str(root_b), "<root>") for r in b.to_pylist()]
+            diff = [(x, y) for x, y in zip(rows_a, rows_b) if x != y]
+            assert not diff, f"{name}.parquet differs: {diff[:2]}"
+
+
+def test_ray_index_equals_local_index(tmp_path, server, videos):
+    manifest = write_manifest(tmp_path / "rt.csv", url_rows(server, {
+        "a": "v25.mp4", "b": "v30.mp4", "gone": "nope.mp4", "garbage": "garbage.mp4"}))
+    local = curate("all", manifest, "--root", tmp_path / "local", *FAST)
+    assert local.exit_code == 1, local.output
+    res = ray_curate("all", manifest, "--root", tmp_path / "ray", *FAST, *RAY)
+    assert res.returncode == 1
+    same_index(tmp_path / "local", tmp_path / "ray", "rt")
+    vt, ft = tables(tmp_path / "ray", "rt")
+    assert vt.column("status").to_pylist() == ["ok", "ok", "not_found", "corrupt"] and ft.num_rows > 0
+    config = json.loads((tmp_path / "ray" / "rt" / "index" / "config.json").read_text())
+    assert config["executor"] == "ray" and config["ray"]["num_cpus"] == 2
+    assert not list((tmp_path / "ray").rglob(".tmp-*"))
+
+
+def test_ray_cribstv_index_equals_local_index(tmp_path):
+    tour, _ = render_tour(tmp_path / "tour.mp4", [Shot("pan", 60), Shot("static", 45), Shot("pan", 50)], seed=5)
+    manifest = write_manifest(tmp_path / "cribstv_rt.csv", [
+        {"video_id": "t", "path": str(tour.path), "category": "indoor", "subcategory": "house"}])
+    assert curate("all", manifest, "--root", tmp_path / "local").exit_code == 0
+    assert ray_curate("all", manifest, "--root", tmp_path / "ray", *RAY).returncode == 0
+    same_index(tmp_path / "local", tmp_path / "ray", "cribstv_rt", ("videos", "frames", "scenes"))
+
+
+def _holders(path: Path) -> list[int]:
+    """Pids of the processes that have `path` open."""
+    target, pids = str(path.resolve()), []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            if any(os.readlink(f"/proc/{pid}/fd/{fd}") == target for fd in os.listdir(f"/proc/{pid}/fd")):
+                pids.append(int(pid))
+        except OSError:
+            continue
+    return pids
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def _kill_worker(proc: subprocess.Popen, video: Path, frames_dir: Path, after_images: int = 20) -> int:
+    """SIGKILL the process decoding `video` once it has written `after_images` images (mid-video)."""
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline:
+        if len(list(frames_dir.rglob("*.jpg"))) >= after_images:
+            workers = [p for p in _holders(video) if p not in (os.getpid(), proc.pid)]
+            if workers:
+                assert "ray::" in _cmdline(workers[0]), _cmdline(workers[0])  # a Ray worker, not the driver
+                os.kill(workers[0], signal.SIGKILL)
+                return workers[0]
+        time.sleep(0.01)
+    raise AssertionError("the video finished before its worker could be killed")
+
+
+@pytest.fixture()
+def long_videos(server, tmp_path):
+    for name in ("long1", "long2"):
+        render_video(server.folder / f"{name}.mp4", fps=30, duration_s=90, size=(480, 272), gop=60, seed=7)
+    return write_manifest(tmp_path / "k.csv", url_rows(server, {"l1": "long1.mp4", "l2": "long2.mp4"}))
+
+
+def test_killed_worker_is_retried_or_reported(tmp_path, long_videos):
+    base = ["all", long_videos, "--trim-s", "1", "--retries", "0"]
+    assert curate(*base, "--root", tmp_path / "local").exit_code == 0
+    root = tmp_path / "ray"
+    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / "l1"
+    cmd = [sys.executable, "-m", "curate", *map(str, base), "--root", str(root), *RAY]
+
+    # no retries left: the lost worker is a status row and the other video still completes
+    proc = subprocess.Popen([*cmd, "--ray-max-retries", "0"], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    _kill_worker(proc, video, frames)
+    assert proc.wait(timeout=300) == 1, proc.stderr.read()[-3000:]
+    vt, ft = tables(root, "k")
+    rows = {r["video_id"]: r for r in vt.to_pylist()}
+    assert rows["l1"]["status"] == "worker_lost" and "Worker" in rows["l1"]["error"], rows["l1"]
+    assert rows["l2"]["status"] == "ok" and set(ft.column("video_id").to_pylist()) == {"l2"}
+
+    # with retries: the next run redoes l1, its worker is killed again, and the retry finishes the video
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    killed = _kill_worker(proc, video, frames)
+    assert proc.wait(timeout=300) == 0, proc.stderr.read()[-3000:]
+    assert not Path(f"/proc/{killed}").exists()
+    same_index(tmp_path / "local", root, "k")
+    for rel in tables(root, "k")[1].column("path").to_pylist():
+        assert (root / rel).read_bytes() == (tmp_path / "local" / rel).read_bytes()
+    assert not list(root.rglob(".tmp-*"))
+
+
+def test_killed_driver_resumes_to_the_same_index(tmp_path, long_videos):
+    base = ["all", long_videos, "--trim-s", "1", "--retries", "0"]
+    assert curate(*base, "--root", tmp_path / "local").exit_code == 0
+    root = tmp_path / "ray"
+    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / "l1"
+    proc = subprocess.Popen([sys.executable, "-m", "curate", *map(str, base), "--root", str(root), *RAY], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while len(list(frames.rglob("*.jpg"))) < 20 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    workers = [p for p in _holders(video) if p != proc.pid]
+    os.kill(proc.pid, signal.SIGKILL)  # the driver only: Ray must stop its tasks by itself
+    proc.wait()
+    assert workers, "the video finished before the driver could be killed"
+    deadline = time.time() + 60
+    while any(Path(f"/proc/{p}").exists() and "ray::" in _cmdline(p) for p in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not any(Path(f"/proc/{p}").exists() and "ray::" in _cmdline(p) for p in workers), "orphan workers"
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # what is left of the dead driver's local Ray instance
+    except ProcessLookupError:
+        pass
+    res = ray_curate(*base, "--root", root, *RAY)
+    assert res.returncode == 0, res.stderr[-3000:]
+    same_index(tmp_path / "local", root, "k")
+    assert not list(root.rglob(".tmp-*"))
+
+
+def test_ray_workers_share_one_download_budget(tmp_path, server, videos):
+    """8 download tasks at once (0.25 CPU each on 2 CPUs), a budget of 2 starts per second."""
+    names = {f"c{i}": ("v25.mp4", "v30.mp4")[i % 2] for i in range(5)}
+    manifest = write_manifest(tmp_path / "rl.csv", url_rows(server, names))
+    res = ray_curate("download", manifest, "--root", tmp_path / "d", "--retries", "0", "--videos-per-hour", "7200",
+                     "--max-concurrent-downloads", "0", "--ray-resources", "download:cpus=0.25", *RAY)
+    assert res.returncode == 1, res.stderr[-3000:]  # downloaded, not extracted
+    report = json.loads((tmp_path / "d" / "rl" / "report" / "downloads.json").read_text())
+    assert report["executor"] == "ray" and report["n_starts"] == 5
+    for window in (0.5, 1.0, 2.0):
+        assert max_in_window(report["starts_s"], window) <= 1 + 2 * window + 1e-6
+    assert report["starts_s"][-1] >= 2.0 - 1e-3
+    assert sorted(p for p in server.requests if p.endswith(".mp4")).count("/v25.mp4") >= 3
+
+
+def test_bad_executor_options_exit_2(tmp_path, videos):
+    manifest = write_manifest(tmp_path / "x.csv", [{"video_id": "a", "path": str(videos["v25"].path),
+                                                     "category": "natural"}])
+    res = curate("all", manifest, "--root", tmp_path / "d", "--executor", "spark")
+    assert res.exit_code == 2 and "--executor 'spark': choose local or ray" in res.output
+    res = curate("all", manifest, "--root", tmp_path / "d", "--ray-resources", "frames:cpus=two")
+    assert res.exit_code == 2 and "'two' is not a number" in res.output
+    res = curate("all", manifest, "--root", tmp_path / "d", "--executor", "ray", "--ray-address", "127.0.0.1:1")
+    assert res.exit_code == 2 and "cannot start or reach Ray" in res.output
