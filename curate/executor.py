@@ -187,6 +187,7 @@ class RayExecutor:
             kwargs = {"address": options.address} if options.address else {
                 "num_cpus": options.num_cpus, "include_dashboard": False}
             try:
+                _reachable(options.address)
                 ray.init(**kwargs, log_to_driver=False, logging_level="warning", configure_logging=True)
             except Exception as e:  # ConnectionError, a version mismatch with the cluster, ...
                 raise ExecutorError(f"--executor ray: cannot start or reach Ray ({options.address or 'local'}): "
@@ -249,6 +250,19 @@ class RayExecutor:
             self._limiter = None
         if self._owned and ray.is_initialized():
             ray.shutdown()
+
+
+def _reachable(address: str | None, timeout_s: float = 10.0) -> None:
+    """Fail fast on a ``host:port`` nobody listens on (ray.init would retry it for minutes)."""
+    import socket
+
+    if not address or address == "auto":
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return  # let Ray interpret it
+    with socket.create_connection((host, int(port)), timeout=timeout_s):
+        pass
 
 
 def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits):
