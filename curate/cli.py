@@ -39,8 +39,8 @@ EXEC = {
                                               "ray://head:10001); default: start a local instance")], None),
     "ray_cpus": (Annotated[int | None, Opt("--ray-cpus", min=1, help="Ray: CPUs of the local instance "
                                            "(default: all)")], None),
-    "ray_max_retries": (Annotated[int, Opt("--ray-max-retries", min=0, help="Ray: re-runs of a task whose worker "
-                                           "died")], 3),
+    "worker_retries": (Annotated[int, Opt("--worker-retries", min=0, help="re-runs of a video whose worker "
+                                          "process died (killed, out of memory)")], 3),
     "ray_resources": (Annotated[list[str] | None, Opt("--ray-resources", help="Ray: per-stage request, e.g. "
                                                       "colmap:cpus=8,memory_gb=16,gpus=1 (stages: download, "
                                                       "shots, frames, colmap)")], None),
@@ -169,8 +169,7 @@ def _ray_options(o: dict) -> RayOptions:
         resources = parse_resources(tuple(o["ray_resources"] or ()))
     except ValueError as e:
         raise _fail(str(e)) from None
-    return RayOptions(address=o["ray_address"], num_cpus=o["ray_cpus"], max_retries=o["ray_max_retries"],
-                      resources=resources)
+    return RayOptions(address=o["ray_address"], num_cpus=o["ray_cpus"], resources=resources)
 
 
 def _config(manifest: Path, o: dict):
@@ -207,7 +206,8 @@ def _config(manifest: Path, o: dict):
                               blur_var=o["blur_var"]),
         rejects=rejects if rejects.is_file() else None, shot_train_frac=o["shot_train_frac"],
         intrinsics=IntrinsicsParams(n_frames=o["colmap_frames"], min_frames=min(30, o["colmap_frames"])),
-        keep_workspace=o["keep_workspace"], executor=o["executor"], ray=_ray_options(o))
+        keep_workspace=o["keep_workspace"], executor=o["executor"], ray=_ray_options(o),
+        worker_retries=o["worker_retries"])
 
 
 def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:

@@ -6,10 +6,10 @@ them. A worker that dies (killed, out of memory) becomes a ``worker_lost`` statu
 are spent; it never stops the run.
 
 On Ray each video is one task with its stage's resource request (`STAGE_RESOURCES`, clamped to the
-largest node so a request never waits for a machine that does not exist), ``max_retries`` for worker
-deaths, and the download limiter lives in one actor. Every node must see the data root at the same
-path (a shared filesystem): workers write there by temporary name and rename, exactly as locally.
-This module is the only one that imports ray.
+largest node so a request never waits for a machine that does not exist) and ``max_retries`` for worker
+deaths (the local pool retries the same way); the download limiter lives in one actor. Every node must
+see the data root at the same path (a shared filesystem): workers write there by temporary name and
+rename, exactly as locally. This module is the only one that imports ray.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
 from multiprocessing.managers import BaseManager
 
@@ -51,7 +52,6 @@ STAGE_RESOURCES = {
 class RayOptions:
     address: str | None = None  # an existing cluster ("auto", "ray://host:10001"); None starts a local instance
     num_cpus: int | None = None  # size of the local instance (None: every core)
-    max_retries: int = 3  # re-runs of a task whose worker died
     resources: tuple[tuple[str, Resources], ...] = ()  # per-stage overrides of STAGE_RESOURCES
 
 
@@ -78,6 +78,22 @@ def parse_resources(items: tuple[str, ...]) -> tuple[tuple[str, Resources], ...]
     return tuple(out)
 
 
+def ray_request(want: Resources, largest: dict, colmap_cuda: bool) -> tuple[dict, bool]:
+    """Ray options (num_cpus, memory in bytes, num_gpus) for `want`, cut down to the `largest` node.
+
+    `largest` holds the biggest ``CPU``, ``memory`` (bytes) and ``GPU`` of any live node; a request above
+    it would wait for ever. Returns the options and whether anything was cut (``gpus="auto"`` never is).
+    """
+    gpus = (1.0 if colmap_cuda else 0.0) if want.gpus == "auto" else float(want.gpus)
+    memory = want.memory_gb * GiB
+    opts = {"num_cpus": min(want.cpus, largest["CPU"]) if largest["CPU"] else want.cpus,
+            "memory": int(min(memory, largest["memory"])) if memory and largest["memory"] else int(memory),
+            "num_gpus": min(gpus, largest["GPU"])}
+    clamped = opts["num_cpus"] < want.cpus or opts["memory"] < int(memory) or (
+        opts["num_gpus"] < gpus and want.gpus != "auto")
+    return opts, clamped
+
+
 def task_id(task) -> str:
     return getattr(task, "video_id", None) or task.row.video_id
 
@@ -95,13 +111,18 @@ _Manager.register("Limiter", LockedLimiter)
 
 
 class LocalExecutor:
-    """``jobs`` processes on this machine (jobs=1: in this process)."""
+    """``jobs`` processes on this machine (jobs=1: in this process).
+
+    A worker process that dies breaks the whole pool, and nothing tells which task killed it; so the
+    tasks that had not finished are run again in a fresh pool, up to `retries` times, as Ray would.
+    """
 
     name = "local"
 
-    def __init__(self, jobs: int = 1, limits: Limits | None = None) -> None:
+    def __init__(self, jobs: int = 1, limits: Limits | None = None, retries: int = 3) -> None:
         self.jobs = jobs
         self.limits = limits or Limits()
+        self.retries = retries
         self._manager: _Manager | None = None
         self._limiter = None
 
@@ -125,14 +146,27 @@ class LocalExecutor:
             for i, task in enumerate(tasks):
                 yield i, fn(task)
             return
-        with ProcessPoolExecutor(max_workers=self.jobs) as pool:
-            futures = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
-            for fut in as_completed(futures):
-                i = futures[fut]
-                try:
-                    yield i, fut.result()
-                except Exception as e:  # a worker process died (BrokenProcessPool) or fn raised
-                    yield i, lost_row(tasks[i], f"{type(e).__name__}: {e}")
+        todo, error = list(range(len(tasks))), ""
+        for _ in range(self.retries + 1):
+            broken = []
+            with ProcessPoolExecutor(max_workers=self.jobs) as pool:
+                futures = {pool.submit(fn, tasks[i]): i for i in todo}
+                for fut in as_completed(futures):
+                    i = futures[fut]
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool as e:
+                        broken.append(i)
+                        error = f"worker process died: {type(e).__name__}: {e}"
+                        continue
+                    except Exception as e:  # fn raised: a bug, reported in the row, not retried
+                        result = lost_row(tasks[i], f"{type(e).__name__}: {e}")
+                    yield i, result
+            if not broken:
+                return
+            todo = sorted(broken)
+        for i in todo:
+            yield i, lost_row(tasks[i], error)
 
     def close(self) -> None:
         if self._manager is not None:
@@ -175,13 +209,15 @@ class RayExecutor:
 
     name = "ray"
 
-    def __init__(self, options: RayOptions, limits: Limits | None = None, colmap_cuda: bool = False) -> None:
+    def __init__(self, options: RayOptions, limits: Limits | None = None, colmap_cuda: bool = False,
+                 retries: int = 3) -> None:
         try:
             import ray
         except ImportError:
             raise ExecutorError("--executor ray needs Ray: pip install 'kbr[ray]'") from None
         self.options = options
         self.limits = limits or Limits()
+        self.retries = retries
         self._owned = not ray.is_initialized()
         if self._owned:
             kwargs = {"address": options.address} if options.address else {
@@ -198,20 +234,19 @@ class RayExecutor:
         self.colmap_cuda = colmap_cuda
         self._remote: dict[Callable, object] = {}
         self._limiter = None
-        self.clamped: list[str] = []  # requests cut down to the largest node, for the closing message
+        self.clamped: list[str] = []  # stages whose request was cut down to the largest node (warned once)
 
     def request(self, stage: str) -> dict:
         """Ray task options for one task of `stage`."""
         want = self.overrides.get(stage, STAGE_RESOURCES.get(stage, Resources()))
-        gpus = (1.0 if self.colmap_cuda else 0.0) if want.gpus == "auto" else float(want.gpus)
-        got = {"num_cpus": min(want.cpus, self.largest["CPU"]) if self.largest["CPU"] else want.cpus,
-               "memory": min(want.memory_gb * GiB, self.largest["memory"]) if want.memory_gb else 0,
-               "num_gpus": min(gpus, self.largest["GPU"])}
-        if got["num_cpus"] < want.cpus or (want.memory_gb and got["memory"] < want.memory_gb * GiB) or (
-                got["num_gpus"] < gpus and want.gpus != "auto"):
-            self.clamped.append(f"{stage}: asked {want}, the largest node has {self.largest}")
-        return {**got, "memory": int(got["memory"]), "max_retries": self.options.max_retries,
-                "retry_exceptions": False}
+        opts, clamped = ray_request(want, self.largest, self.colmap_cuda)
+        if clamped and stage not in self.clamped:
+            self.clamped.append(stage)
+            from curate.pipeline import console
+
+            console.print(f"[yellow]warning: {stage}: asked for {want}, the largest node has "
+                          f"{self.largest}: asking for {opts}")
+        return {**opts, "max_retries": self.retries, "retry_exceptions": False}
 
     def threads(self, stage: str) -> int:
         return max(1, int(self.request(stage)["num_cpus"]))
@@ -265,12 +300,13 @@ def _reachable(address: str | None, timeout_s: float = 10.0) -> None:
         pass
 
 
-def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits):
-    """The executor a run asked for (``local`` or ``ray``)."""
+def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits, retries: int = 3):
+    """The executor a run asked for (``local`` or ``ray``); `retries`: re-runs of a task whose worker died."""
     if kind == "local":
-        return LocalExecutor(jobs, limits)
+        return LocalExecutor(jobs, limits, retries)
     if kind == "ray":
         from curate import colmap
 
-        return RayExecutor(ray_options, limits, colmap_cuda=bool(colmap.available()) and colmap.has_gpu())
+        return RayExecutor(ray_options, limits, colmap_cuda=bool(colmap.available()) and colmap.has_gpu(),
+                           retries=retries)
     raise ExecutorError(f"--executor {kind!r}: choose local or ray")

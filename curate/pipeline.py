@@ -67,6 +67,7 @@ class CurateConfig:
     intrinsics: IntrinsicsParams = field(default_factory=IntrinsicsParams)
     keep_workspace: bool = False
     executor: str = "local"  # or "ray" (`curate.executor`); jobs applies to local only
+    worker_retries: int = 3  # re-runs of a video whose worker process died
     ray: RayOptions = field(default_factory=RayOptions)
 
     @property
@@ -364,7 +365,7 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str]) -> tu
         sweep_tmp(folder)  # leftovers of a killed run; frame folders are swept per video
     work = [s for s in STAGES if s in stages and (s != "scenes" or cfg.kind == "cribstv")]
     if work:
-        ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits)
+        ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits, cfg.worker_retries)
         try:
             for stage in work:
                 STAGES[stage](rows, cfg, ex)

@@ -18,9 +18,10 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import write_manifest
+from tests.curate.runs import cmdline, holders, kill_worker, same_index
 from tests.curate.test_limiter import max_in_window
 from tests.curate.test_pipeline import FAST, REPO, curate, tables, url_rows
-from tests.synth import Shot, render_tour, render_video
+from tests.synth import Shot, render_tour
 
 pytest.importorskip("ray")
 
@@ -32,21 +33,6 @@ def ray_curate(*args, check: bool = True) -> subprocess.CompletedProcess:
                          text=True, timeout=600)
     assert not check or res.returncode in (0, 1), res.stderr[-3000:]
     return res
-
-
-def same_index(root_a: Path, root_b: Path, dataset: str, names=("videos", "frames")) -> None:
-    """The Parquet tables under two roots are equal, up to the root itself inside error texts."""
-    import pyarrow.parquet as pq
-
-    for name in names:
-        a = pq.read_table(root_a / dataset / "index" / f"{name}.parquet")
-        b = pq.read_table(root_b / dataset / "index" / f"{name}.parquet")
-        assert a.schema.equals(b.schema) and a.num_rows == b.num_rows, name
-        if not a.equals(b):
-            rows_a = [json.dumps(r, default=str).replace(str(root_a), "<root>") for r in a.to_pylist()]
-            rows_b = [json.dumps(r, default=str).replace(str(root_b), "<root>") for r in b.to_pylist()]
-            diff = [(x, y) for x, y in zip(rows_a, rows_b) if x != y]
-            assert not diff, f"{name}.parquet differs: {diff[:2]}"
 
 
 def test_ray_index_equals_local_index(tmp_path, server, videos):
@@ -73,46 +59,6 @@ def test_ray_cribstv_index_equals_local_index(tmp_path):
     same_index(tmp_path / "local", tmp_path / "ray", "cribstv_rt", ("videos", "frames", "scenes"))
 
 
-def _holders(path: Path) -> list[int]:
-    """Pids of the processes that have `path` open."""
-    target, pids = str(path.resolve()), []
-    for pid in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            if any(os.readlink(f"/proc/{pid}/fd/{fd}") == target for fd in os.listdir(f"/proc/{pid}/fd")):
-                pids.append(int(pid))
-        except OSError:
-            continue
-    return pids
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-    except OSError:
-        return ""
-
-
-def _kill_worker(proc: subprocess.Popen, video: Path, frames_dir: Path, after_images: int = 20) -> int:
-    """SIGKILL the process decoding `video` once it has written `after_images` images (mid-video)."""
-    deadline = time.time() + 300
-    while proc.poll() is None and time.time() < deadline:
-        if len(list(frames_dir.rglob("*.jpg"))) >= after_images:
-            workers = [p for p in _holders(video) if p not in (os.getpid(), proc.pid)]
-            if workers:
-                assert "ray::" in _cmdline(workers[0]), _cmdline(workers[0])  # a Ray worker, not the driver
-                os.kill(workers[0], signal.SIGKILL)
-                return workers[0]
-        time.sleep(0.01)
-    raise AssertionError("the video finished before its worker could be killed")
-
-
-@pytest.fixture()
-def long_videos(server, tmp_path):
-    for name in ("long1", "long2"):
-        render_video(server.folder / f"{name}.mp4", fps=30, duration_s=90, size=(480, 272), gop=60, seed=7)
-    return write_manifest(tmp_path / "k.csv", url_rows(server, {"l1": "long1.mp4", "l2": "long2.mp4"}))
-
-
 def test_killed_worker_is_retried_or_reported(tmp_path, long_videos):
     base = ["all", long_videos, "--trim-s", "1", "--retries", "0"]
     assert curate(*base, "--root", tmp_path / "local").exit_code == 0
@@ -121,9 +67,9 @@ def test_killed_worker_is_retried_or_reported(tmp_path, long_videos):
     cmd = [sys.executable, "-m", "curate", *map(str, base), "--root", str(root), *RAY]
 
     # no retries left: the lost worker is a status row and the other video still completes
-    proc = subprocess.Popen([*cmd, "--ray-max-retries", "0"], cwd=REPO, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([*cmd, "--worker-retries", "0"], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    _kill_worker(proc, video, frames)
+    kill_worker(proc, video, frames)
     assert proc.wait(timeout=300) == 1, proc.stderr.read()[-3000:]
     vt, ft = tables(root, "k")
     rows = {r["video_id"]: r for r in vt.to_pylist()}
@@ -132,7 +78,7 @@ def test_killed_worker_is_retried_or_reported(tmp_path, long_videos):
 
     # with retries: the next run redoes l1, its worker is killed again, and the retry finishes the video
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    killed = _kill_worker(proc, video, frames)
+    killed = kill_worker(proc, video, frames)
     assert proc.wait(timeout=300) == 0, proc.stderr.read()[-3000:]
     assert not Path(f"/proc/{killed}").exists()
     same_index(tmp_path / "local", root, "k")
@@ -151,14 +97,14 @@ def test_killed_driver_resumes_to_the_same_index(tmp_path, long_videos):
     deadline = time.time() + 300
     while len(list(frames.rglob("*.jpg"))) < 20 and time.time() < deadline and proc.poll() is None:
         time.sleep(0.01)
-    workers = [p for p in _holders(video) if p != proc.pid]
+    workers = [p for p in holders(video) if p != proc.pid]
     os.kill(proc.pid, signal.SIGKILL)  # the driver only: Ray must stop its tasks by itself
     proc.wait()
     assert workers, "the video finished before the driver could be killed"
     deadline = time.time() + 60
-    while any(Path(f"/proc/{p}").exists() and "ray::" in _cmdline(p) for p in workers) and time.time() < deadline:
+    while any(Path(f"/proc/{p}").exists() and "ray::" in cmdline(p) for p in workers) and time.time() < deadline:
         time.sleep(0.1)
-    assert not any(Path(f"/proc/{p}").exists() and "ray::" in _cmdline(p) for p in workers), "orphan workers"
+    assert not any(Path(f"/proc/{p}").exists() and "ray::" in cmdline(p) for p in workers), "orphan workers"
     try:
         os.killpg(proc.pid, signal.SIGKILL)  # what is left of the dead driver's local Ray instance
     except ProcessLookupError:

@@ -1,0 +1,16 @@
+"""Fixtures of the executor tests."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.conftest import write_manifest
+from tests.curate.test_pipeline import url_rows
+from tests.synth import render_video
+
+
+@pytest.fixture()
+def long_videos(server, tmp_path):
+    for name in ("long1", "long2"):
+        render_video(server.folder / f"{name}.mp4", fps=30, duration_s=90, size=(480, 272), gop=60, seed=7)
+    return write_manifest(tmp_path / "k.csv", url_rows(server, {"l1": "long1.mp4", "l2": "long2.mp4"}))

@@ -1,0 +1,58 @@
+"""The executor layer without Ray: resource requests, option parsing, and the local pool's worker deaths."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from curate.executor import GiB, Resources, parse_resources, ray_request
+from tests.curate.runs import kill_worker, same_index
+from tests.curate.test_pipeline import REPO, curate, tables
+
+LARGEST = {"CPU": 2.0, "memory": 16 * GiB, "GPU": 0.0}
+
+
+def test_requests_are_cut_to_the_largest_node():
+    opts, clamped = ray_request(Resources(cpus=4, memory_gb=8, gpus="auto"), LARGEST, colmap_cuda=True)
+    assert opts == {"num_cpus": 2.0, "memory": 8 * GiB, "num_gpus": 0.0} and clamped  # cpus cut; auto GPU: none
+    opts, clamped = ray_request(Resources(cpus=0.5, memory_gb=0.5), LARGEST, colmap_cuda=False)
+    assert opts == {"num_cpus": 0.5, "memory": GiB // 2, "num_gpus": 0.0} and not clamped
+    gpu_node = {**LARGEST, "GPU": 8.0}
+    assert ray_request(Resources(gpus="auto"), gpu_node, colmap_cuda=True)[0]["num_gpus"] == 1.0
+    assert ray_request(Resources(gpus="auto"), gpu_node, colmap_cuda=False)[0]["num_gpus"] == 0.0
+    opts, clamped = ray_request(Resources(memory_gb=64, gpus=1), LARGEST, colmap_cuda=False)
+    assert opts["memory"] == 16 * GiB and opts["num_gpus"] == 0.0 and clamped
+
+
+def test_parse_resources():
+    (stage, res), = parse_resources(("colmap:cpus=8,memory_gb=16,gpus=0.5",))
+    assert stage == "colmap" and res == Resources(cpus=8, memory_gb=16, gpus=0.5)
+    assert parse_resources(("frames:cpus=2",))[0][1] == Resources(cpus=2, memory_gb=2)  # the rest: defaults
+    for bad, msg in [("decode:cpus=1", "STAGE one of"), ("frames:threads=2", "is not cpus="),
+                     ("frames:cpus=-1", "must not be negative"), ("frames", "expected STAGE:")]:
+        with pytest.raises(ValueError, match=msg):
+            parse_resources((bad,))
+
+
+def test_killed_pool_worker_is_retried_or_reported(tmp_path, long_videos):
+    """--jobs 2: a killed worker process breaks the pool; its unfinished videos are rerun in a fresh one."""
+    base = ["all", long_videos, "--trim-s", "1", "--retries", "0"]
+    assert curate(*base, "--root", tmp_path / "one").exit_code == 0
+    root = tmp_path / "pool"
+    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / "l1"
+    cmd = [sys.executable, "-m", "curate", *map(str, base), "--root", str(root), "--jobs", "2"]
+
+    proc = subprocess.Popen([*cmd, "--worker-retries", "0"], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    kill_worker(proc, video, frames, marker="curate")
+    assert proc.wait(timeout=300) == 1, proc.stderr.read()[-3000:]
+    rows = {r["video_id"]: r for r in tables(root, "k")[0].to_pylist()}
+    assert rows["l1"]["status"] == "worker_lost" and "worker process died" in rows["l1"]["error"], rows["l1"]
+
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    kill_worker(proc, video, frames, marker="curate")
+    assert proc.wait(timeout=300) == 0, proc.stderr.read()[-3000:]
+    same_index(tmp_path / "one", root, "k")
+    assert not list(root.rglob(".tmp-*"))
