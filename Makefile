@@ -4,6 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 JOBS   ?= 2
 ROOT   ?= data
+CURATE ?=
 
 .PHONY: setup demo test dataset cribstv train eval bench lint clean-demo
 
@@ -14,7 +15,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(BIN)/pip install --upgrade --quiet pip
 	$(BIN)/pip install --quiet -c constraints.txt -e ".[all,dev]"
 	$(BIN)/pip install --quiet --no-deps -c constraints.txt "scenedetect>=0.7,<0.8"
-	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, pycolmap, torch, torchvision, timm, kornia, scipy, h5py; \
+	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, pycolmap, torch, torchvision, timm, kornia, scipy, h5py, ray; \
 		print('kbr: environment ok, OpenCV', cv2.__version__, 'PySceneDetect', scenedetect.__version__)"
 	touch $@
 
@@ -37,7 +38,7 @@ test: setup
 
 # The real SlowTV: 40 YouTube videos (~1.7M frames at 1280x720, about 200 GB of JPEGs).
 dataset: setup
-	$(BIN)/kbr curate all manifests/slowtv.csv --root $(ROOT) --jobs $(JOBS)
+	$(BIN)/kbr curate all manifests/slowtv.csv --root $(ROOT) --jobs $(JOBS) $(CURATE)
 
 # KBR (ConvNeXt-B + DispNet, learned intrinsics) on the curated SlowTV, plus CribsTV when it is curated.
 train: setup
@@ -46,7 +47,7 @@ train: setup
 
 # CribsTV from your own tour list (manifests/cribstv.csv ships the schema only, see README).
 cribstv: setup
-	$(BIN)/kbr curate all manifests/cribstv.csv --root $(ROOT) --jobs $(JOBS)
+	$(BIN)/kbr curate all manifests/cribstv.csv --root $(ROOT) --jobs $(JOBS) $(CURATE)
 
 # Zero-shot suite: every targets NPZ converted into $(EVAL)/targets -> predict -> score -> table over all models.
 MODEL ?= kbr
@@ -63,6 +64,7 @@ bench: setup
 	$(BIN)/python bench/eval_score.py
 	$(BIN)/python bench/colmap.py
 	$(BIN)/python bench/train_step.py --config tiny
+	$(BIN)/python bench/executor.py
 
 lint: setup
 	$(BIN)/ruff check .
