@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import pickle
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -317,8 +320,12 @@ def test_static_camera_fails_cleanly_with_default_k(tmp_path):
     assert not (folder / WORKSPACE).exists() and not list(folder.glob(f"{TMP_MARK}*"))  # workspace cleaned up
 
 
-def test_the_curate_pipeline_fills_k_from_colmap(room, tmp_path):
-    """The real pipeline: MP4 -> `kbr curate all --colmap` -> K in videos.parquet and frames.parquet."""
+@pytest.mark.parametrize("executor", ["local", "ray"])
+def test_the_curate_pipeline_fills_k_from_colmap(room, tmp_path, executor):
+    """The real pipeline: MP4 -> `kbr curate all --colmap` -> K in videos.parquet and frames.parquet.
+
+    With ``--executor ray`` the COLMAP task asks for 4 CPUs, cut down to the local instance's 2.
+    """
     import av
     import numpy as np
     import pyarrow.parquet as pq
@@ -340,9 +347,17 @@ def test_the_curate_pipeline_fills_k_from_colmap(room, tmp_path):
         for packet in stream.encode():
             out.mux(packet)
     manifest = write_manifest(tmp_path / "rooms.csv", [{"video_id": "room", "path": str(clip), "category": "indoor"}])
-    res = CliRunner().invoke(app, ["all", str(manifest), "--root", str(tmp_path / "d"), "--trim-s", "0", "--keep",
-                                   "60", "--every", "60", "--colmap", "--colmap-frames", "60"], catch_exceptions=False)
-    assert res.exit_code == 0, res.output
+    args = ["all", str(manifest), "--root", str(tmp_path / "d"), "--trim-s", "0", "--keep", "60", "--every", "60",
+            "--colmap", "--colmap-frames", "60"]
+    if executor == "ray":
+        pytest.importorskip("ray")
+        res = subprocess.run([sys.executable, "-m", "curate", *args, "--executor", "ray", "--ray-cpus", "2"],
+                             cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=900)
+        assert res.returncode == 0, res.stderr[-3000:]
+        assert "warning: colmap: asked for" in res.stderr  # 4 CPUs requested, the largest node has 2
+    else:
+        res = CliRunner().invoke(app, args, catch_exceptions=False)
+        assert res.exit_code == 0, res.output
     video = pq.read_table(tmp_path / "d" / "rooms" / "index" / "videos.parquet").to_pylist()[0]
     assert (video["k_source"], video["k_status"]) == ("colmap", "ok"), video["k_error"]
     assert video["fx"] == pytest.approx(500.0, rel=0.03) and video["fy"] == pytest.approx(500.0, rel=0.03)
