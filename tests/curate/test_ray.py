@@ -50,6 +50,48 @@ def test_ray_index_equals_local_index(tmp_path, server, videos):
     assert not list((tmp_path / "ray").rglob(".tmp-*"))
 
 
+@pytest.fixture()
+def cluster(tmp_path):
+    """A one-node Ray cluster started the way the README says (`ray start --head`); yields its address."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    ray_bin = Path(sys.executable).with_name("ray")
+    head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", "--port", str(port), "--num-cpus", "2",
+                             "--include-dashboard=false", "--disable-usage-stats"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.2)
+        yield f"127.0.0.1:{port}"
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait()
+
+
+def test_existing_cluster_via_ray_address(tmp_path, server, videos, cluster):
+    manifest = write_manifest(tmp_path / "cl.csv", url_rows(server, {"a": "v25.mp4", "b": "v30.mp4"}))
+    assert curate("all", manifest, "--root", tmp_path / "local", *FAST).exit_code == 0
+    res = ray_curate("all", manifest, "--root", tmp_path / "ray", *FAST, "--executor", "ray", "--ray-address", cluster)
+    assert res.returncode == 0, res.stderr[-3000:]
+    same_index(tmp_path / "local", tmp_path / "ray", "cl")
+    server.requests.clear()  # the first driver left the cluster up; a second one finds everything done
+    res = ray_curate("all", manifest, "--root", tmp_path / "ray", *FAST, "--executor", "ray", "--ray-address", cluster)
+    assert res.returncode == 0 and server.requests == [], res.stderr[-3000:]
+    same_index(tmp_path / "local", tmp_path / "ray", "cl")
+
+
 def test_ray_cribstv_index_equals_local_index(tmp_path):
     tour, _ = render_tour(tmp_path / "tour.mp4", [Shot("pan", 60), Shot("static", 45), Shot("pan", 50)], seed=5)
     manifest = write_manifest(tmp_path / "cribstv_rt.csv", [
