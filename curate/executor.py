@@ -220,8 +220,9 @@ class RayExecutor:
         self.retries = retries
         self._owned = not ray.is_initialized()
         if self._owned:
+            # address="local" always starts a new instance, even beside a `ray start` cluster or a stale record of one
             kwargs = {"address": options.address} if options.address else {
-                "num_cpus": options.num_cpus, "include_dashboard": False}
+                "address": "local", "num_cpus": options.num_cpus, "include_dashboard": False}
             try:
                 _reachable(options.address)
                 ray.init(**kwargs, log_to_driver=False, logging_level="warning", configure_logging=True)
