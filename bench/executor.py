@@ -36,7 +36,8 @@ def timed(cmd: list[str]) -> float:
 
 
 def bare_ray(cpus: int) -> float:
-    code = f"import ray; ray.init(num_cpus={cpus}, include_dashboard=False, log_to_driver=False); ray.shutdown()"
+    code = (f"import ray; ray.init(address='local', num_cpus={cpus}, include_dashboard=False, log_to_driver=False); "
+            "ray.shutdown()")
     return timed([sys.executable, "-c", code])
 
 
