@@ -140,3 +140,15 @@ def test_process_pool_downloads_share_one_budget(tmp_path, server, videos):
     for window in (0.5, 1.0, 1.5):
         assert max_in_window(starts, window) <= 1 + 2 * window + 1e-6
     assert starts[-1] >= 1.5 - 1e-3  # 4 starts at 2/s with a burst of 1 take at least 1.5 s
+
+
+def test_a_rate_limit_pauses_every_later_download(tmp_path, server, videos):
+    """HTTP 429 on the first row: the next row's download does not start before the long backoff is over."""
+    rows = url_rows(server, {"busy": "status/429/busy.mp4", "ok": "v25.mp4"})
+    manifest = write_manifest(tmp_path / "rl.csv", rows)
+    res = curate("download", manifest, "--root", tmp_path / "d", "--retries", "0", "--long-backoff-s", "2")
+    assert res.exit_code == 1, res.output
+    vt, _ = tables(tmp_path / "d", "rl")
+    assert vt.column("status").to_pylist() == ["rate_limited", "not_extracted"]
+    starts = json.loads((tmp_path / "d" / "rl" / "report" / "downloads.json").read_text())["starts_s"]
+    assert len(starts) == 2 and starts[1] >= 2.0  # the pause the 429 set, though this row never saw a 429
