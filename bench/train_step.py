@@ -60,7 +60,8 @@ def main() -> None:
     import torch
 
     from train.config import load_config
-    from train.trainer import KBRModel, aug_config, build_datasets, build_loader
+    from train.objective import KBRModel
+    from train.trainer import aug_config, build_datasets, build_loader
 
     cfg = load_config(args.config)
     cfg["model"]["depth"]["pretrained"] = cfg["model"]["pose"]["pretrained"] = False  # no hub here

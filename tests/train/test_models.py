@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from train.models import N_SCALES, create_depth_net, create_pose_net, disp_to_depth
-from train.trainer import compute_loss
+from train.objective import compute_loss
 
 
 def test_disp_to_depth_range():

@@ -9,7 +9,7 @@ import torch
 from typer.testing import CliRunner
 
 from tests.train.conftest import tiny_cfg
-from train import trainer
+from train import objective
 from train.config import ConfigError, list_configs, load_config
 from train.export import is_kbr_checkpoint, load_depth_net
 from train.trainer import fit, lr_lambda
@@ -73,7 +73,7 @@ def test_fit_checkpoints_and_exact_resume(mini, tmp_path):
 
 
 def test_non_finite_loss_is_skipped(mini, tmp_path, monkeypatch):
-    real = trainer.compute_loss
+    real = objective.compute_loss
     calls = {"n": 0}
 
     def flaky(*args, **kw):
@@ -81,7 +81,7 @@ def test_non_finite_loss_is_skipped(mini, tmp_path, monkeypatch):
         calls["n"] += 1
         return (loss * float("nan") if calls["n"] == 2 else loss), stats
 
-    monkeypatch.setattr(trainer, "compute_loss", flaky)
+    monkeypatch.setattr(objective, "compute_loss", flaky)
     cfg = tiny_cfg(**{"train.ckpt_every": 100})
     s = fit(cfg, [mini], tmp_path / "nan", device="cpu", max_steps=3, progress=False)
     assert s["skipped"] == 1 and s["steps"] == 3
