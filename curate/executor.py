@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 from multiprocessing.managers import BaseManager
 
 from curate.limiter import Limits, LockedLimiter
-from curate.status import LOST
+from curate.status import CRASHED, LOST
 
 GiB = 1 << 30
 
@@ -98,9 +98,10 @@ def task_id(task) -> str:
     return getattr(task, "video_id", None) or task.row.video_id
 
 
-def lost_row(task, error: str) -> dict:
-    return {"video_id": task_id(task), "status": LOST, "error": error.strip().splitlines()[0][:500] if error.strip()
-            else "worker lost", "cached": False}
+def lost_row(task, error: str, status: str = LOST) -> dict:
+    """The row of a task the executor could not get a result for (`LOST` or `CRASHED`)."""
+    first = error.strip().splitlines()[0][:500] if error.strip() else "worker lost"
+    return {"video_id": task_id(task), "status": status, "error": first, "cached": False}
 
 
 class _Manager(BaseManager):
@@ -144,7 +145,11 @@ class LocalExecutor:
     def map(self, fn: Callable[[object], dict], tasks: list, stage: str) -> Iterator[tuple[int, dict]]:
         if self.jobs <= 1 or len(tasks) <= 1:
             for i, task in enumerate(tasks):
-                yield i, fn(task)
+                try:
+                    result = fn(task)
+                except Exception as e:  # fn raised: a bug, reported in the row; the other videos go on
+                    result = lost_row(task, f"{type(e).__name__}: {e}", CRASHED)
+                yield i, result
             return
         todo, error = list(range(len(tasks))), ""
         for _ in range(self.retries + 1):
@@ -160,7 +165,7 @@ class LocalExecutor:
                         error = f"worker process died: {type(e).__name__}: {e}"
                         continue
                     except Exception as e:  # fn raised: a bug, reported in the row, not retried
-                        result = lost_row(tasks[i], f"{type(e).__name__}: {e}")
+                        result = lost_row(tasks[i], f"{type(e).__name__}: {e}", CRASHED)
                     yield i, result
             if not broken:
                 return
@@ -275,7 +280,9 @@ class RayExecutor:
                 i = refs[ref]
                 try:
                     yield i, ray.get(ref)
-                except ray.exceptions.RayError as e:  # the worker died more often than max_retries, or fn raised
+                except ray.exceptions.RayTaskError as e:  # fn raised: a bug, not retried (retry_exceptions=False)
+                    yield i, lost_row(tasks[i], f"{type(e.cause).__name__}: {e.cause}", CRASHED)
+                except ray.exceptions.RayError as e:  # the worker died more often than max_retries
                     yield i, lost_row(tasks[i], f"{type(e).__name__}: {e}")
 
     def close(self) -> None:

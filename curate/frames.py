@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 
 from curate.index import FRAME_PART
 from curate.sampling import exact, grid_window, kept_blocks, shot_blocks
-from curate.status import LOST, OK
+from curate.status import OK, RERUN
 from curate.util import atomic_write_json, read_json, tmp_name
 from curate.video import VideoError, duration, sample_displayed
 
@@ -122,8 +122,8 @@ def extract_video(task: FrameTask) -> dict:
     result = {"video_id": task.video_id, "status": "ok", "error": None, "n_frames": 0, "cached": False}
     key = task.params.key()
     done = read_json(task.out_dir / DONE)
-    if done and done.get("key") == key and done["status"] != LOST and (done["status"] != OK or (task.out_dir / PART)
-                                                                   .exists()):
+    reusable = done and done.get("key") == key and done["status"] not in RERUN
+    if reusable and (done["status"] != OK or (task.out_dir / PART).exists()):
         return {**result, **{k: done[k] for k in ("status", "error", "n_frames")}, "cached": True}
     shutil.rmtree(task.out_dir, ignore_errors=True)  # stale parameters or a killed run: start clean
     task.out_dir.mkdir(parents=True)

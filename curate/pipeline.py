@@ -30,7 +30,7 @@ from curate.manifest import ManifestRow
 from curate.sampling import assign_shot_splits, assign_splits
 from curate.scenes import DetectParams, ShotTask, Thresholds, detect_video
 from curate.shots import decide, kept_bounds, read_rejects, unknown_rejects
-from curate.status import LOST, OK
+from curate.status import OK, RERUN
 from curate.util import atomic_write_json, read_json, sweep_tmp
 
 console = Console(stderr=True)
@@ -153,6 +153,11 @@ def run_pool(fn: Callable[[object], dict], tasks: list, ex, label: str) -> list[
     return results  # type: ignore[return-value]
 
 
+def _mark(path: Path, res: dict, record: dict) -> None:
+    """Commit an executor-made failure (`RERUN`: the worker died or raised) where the stage keeps its records."""
+    atomic_write_json(path, {**record, "status": res["status"], "error": res["error"]})
+
+
 def _describe(result: dict) -> str:
     return f"{result['video_id']}: {result['status']}"
 
@@ -168,8 +173,8 @@ def download_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]
     for task, res in zip(tasks, results):
         rec_path = cfg.videos_dir / f"{task.video_id}.json"
         prev = read_json(rec_path) or {}
-        if res["status"] == LOST and prev.get("status") != OK:  # retried by the next run, like any transient
-            atomic_write_json(rec_path, {**prev, "video_id": task.video_id, "status": LOST, "error": res["error"]})
+        if res["status"] in RERUN and prev.get("status") != OK:  # retried by the next run, like any transient
+            _mark(rec_path, res, {**prev, "video_id": task.video_id})
     return results
 
 
@@ -189,8 +194,8 @@ def scenes_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]:
             tasks.append(cfg.shot_task(row, rec))
     results = _run_decoding(detect_video, tasks, cfg, ex, "shots")
     for task, res in zip(tasks, results):
-        if res["status"] == LOST:  # detect_video redoes it next run
-            atomic_write_json(task.out, {"key": task.params.key(), "status": LOST, "error": res["error"], "shots": []})
+        if res["status"] in RERUN:  # detect_video redoes it next run
+            _mark(task.out, res, {"key": task.params.key(), "shots": []})
     return results
 
 
@@ -201,9 +206,8 @@ def frames_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]:
                       cfg.encode_threads) for p in plans(rows, cfg) if p.params is not None]
     results = _run_decoding(extract_video, todo, cfg, ex, "frames")
     for task, res in zip(todo, results):
-        if res["status"] == LOST:  # extract_video redoes it next run; the index shows why it is missing
-            atomic_write_json(task.out_dir / DONE, {"key": task.params.key(), "status": LOST, "error": res["error"],
-                                                    "n_frames": 0})
+        if res["status"] in RERUN:  # extract_video redoes it next run; the index shows why it is missing
+            _mark(task.out_dir / DONE, res, {"key": task.params.key(), "n_frames": 0})
     return results
 
 

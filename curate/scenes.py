@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from curate.sampling import Tick, shot_ticks
-from curate.status import LOST
+from curate.status import RERUN
 from curate.util import atomic_write_json, read_json
 
 ANALYSIS_WIDTH = 320
@@ -195,7 +195,7 @@ def detect_video(task: ShotTask) -> dict:
 
     key = task.params.key()
     done = read_json(task.out)
-    if done and done.get("key") == key and done["status"] not in ("shot_error", LOST):  # unexplained: retried
+    if done and done.get("key") == key and done["status"] not in ("shot_error", *RERUN):  # unexplained: retried
         return {"video_id": task.video_id, "status": done["status"], "error": done["error"], "cached": True}
     result = {"video_id": task.video_id, "status": "ok", "error": None, "key": key, "params": asdict(task.params)}
     try:

@@ -9,10 +9,12 @@ import re
 
 OK = "ok"
 LOST = "worker_lost"  # the worker process died (killed, out of memory) more often than the executor retries
+CRASHED = "worker_error"  # the worker function raised (a bug): reported, not retried within the run
+RERUN = frozenset({LOST, CRASHED})  # recorded by the executor, not the worker: a later run always redoes them
 PERMANENT = frozenset({"unavailable", "private", "removed", "not_found", "format_missing", "age_restricted",
                        "geo_blocked", "too_short", "no_shots", "live"})
 TRANSIENT = frozenset({"rate_limited", "bot_check", "http_error", "timeout", "corrupt", "download_error",
-                       "missing_file", "io_error", "shot_error", "not_detected", "not_extracted", "stale", LOST})
+                       "missing_file", "io_error", "shot_error", "not_detected", "not_extracted", "stale", *RERUN})
 LONG_BACKOFF = frozenset({"rate_limited", "bot_check"})
 
 # First match wins: the specific YouTube phrasings before the generic HTTP ones.

@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from curate.executor import GiB, Resources, parse_resources, ray_request
+from curate.executor import GiB, LocalExecutor, Resources, parse_resources, ray_request
+from curate.frames import FrameTask
 from tests.curate.runs import kill_worker, same_index
 from tests.curate.test_pipeline import REPO, curate, tables
 
@@ -34,6 +35,20 @@ def test_parse_resources():
                      ("frames:cpus=-1", "must not be negative"), ("frames", "expected STAGE:")]:
         with pytest.raises(ValueError, match=msg):
             parse_resources((bad,))
+
+
+def _explode(task: FrameTask) -> dict:
+    if task.video_id == "bad":
+        raise ZeroDivisionError("a bug in the worker")
+    return {"video_id": task.video_id, "status": "ok", "error": None}
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_raising_worker_is_a_status_row(tmp_path, jobs):
+    tasks = [FrameTask(vid, tmp_path, tmp_path, tmp_path, None) for vid in ("a", "bad", "c")]
+    rows = dict(LocalExecutor(jobs).map(_explode, tasks, "frames"))
+    assert [rows[i]["status"] for i in range(3)] == ["ok", "worker_error", "ok"]
+    assert rows[1]["error"] == "ZeroDivisionError: a bug in the worker"
 
 
 def test_killed_pool_worker_is_retried_or_reported(tmp_path, long_videos):
