@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from curate.intrinsics import IntrinsicsParams
+    from curate.attempts import IntrinsicsParams
 
 # Names of each camera model's parameters, in COLMAP's order.
 PARAM_NAMES = {

@@ -174,7 +174,7 @@ def _ray_options(o: dict) -> RayOptions:
 
 def _config(manifest: Path, o: dict):
     """Resolve every option group into a CurateConfig; defaults for groups a command does not take."""
-    from curate.intrinsics import IntrinsicsParams
+    from curate.attempts import IntrinsicsParams
     from curate.pipeline import CurateConfig
     from curate.scenes import DetectParams, Thresholds
 
