@@ -21,10 +21,13 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
 from multiprocessing.managers import BaseManager
 
-from curate.limiter import Limits, LockedLimiter
+from rich.console import Console
+
+from curate.limiter import DownloadLimiter, Limits
 from curate.status import CRASHED, LOST
 
 GiB = 1 << 30
+console = Console(stderr=True)  # the one the progress bars draw on (`curate.pipeline` uses it too)
 
 
 class ExecutorError(RuntimeError):
@@ -108,7 +111,7 @@ class _Manager(BaseManager):
     pass
 
 
-_Manager.register("Limiter", LockedLimiter)
+_Manager.register("Limiter", DownloadLimiter)
 
 
 class LocalExecutor:
@@ -135,7 +138,7 @@ class LocalExecutor:
         """The download limiter every worker of this run shares."""
         if self._limiter is None:
             if self.jobs <= 1:
-                self._limiter = LockedLimiter(self.limits)
+                self._limiter = DownloadLimiter(self.limits)
             else:
                 self._manager = _Manager()
                 self._manager.start()
@@ -180,7 +183,7 @@ class LocalExecutor:
 
 
 class RayLimiter:
-    """The limiter actor seen through the `LockedLimiter` methods; picklable into tasks."""
+    """The limiter actor seen through the `DownloadLimiter` methods; picklable into tasks."""
 
     def __init__(self, actor) -> None:
         self.actor = actor
@@ -214,7 +217,7 @@ class RayExecutor:
 
     name = "ray"
 
-    def __init__(self, options: RayOptions, limits: Limits | None = None, colmap_cuda: bool = False,
+    def __init__(self, options: RayOptions, limits: Limits | None = None, colmap_cuda: bool | None = None,
                  retries: int = 3) -> None:
         try:
             import ray
@@ -237,7 +240,7 @@ class RayExecutor:
         self.overrides = dict(options.resources)
         nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
         self.largest = {k: max((n.get(k, 0.0) for n in nodes), default=0.0) for k in ("CPU", "memory", "GPU")}
-        self.colmap_cuda = colmap_cuda
+        self.colmap_cuda = colmap_cuda  # None: ask pycolmap, once, when a stage wants gpus="auto"
         self._remote: dict[Callable, object] = {}
         self._limiter = None
         self.clamped: list[str] = []  # stages whose request was cut down to the largest node (warned once)
@@ -245,11 +248,13 @@ class RayExecutor:
     def request(self, stage: str) -> dict:
         """Ray task options for one task of `stage`."""
         want = self.overrides.get(stage, STAGE_RESOURCES.get(stage, Resources()))
-        opts, clamped = ray_request(want, self.largest, self.colmap_cuda)
+        if want.gpus == "auto" and self.colmap_cuda is None:
+            from curate import colmap
+
+            self.colmap_cuda = bool(colmap.available()) and colmap.has_gpu()
+        opts, clamped = ray_request(want, self.largest, bool(self.colmap_cuda))
         if clamped and stage not in self.clamped:
             self.clamped.append(stage)
-            from curate.pipeline import console
-
             console.print(f"[yellow]warning: {stage}: asked for {want}, the largest node has "
                           f"{self.largest}: asking for {opts}")
         return {**opts, "max_retries": self.retries, "retry_exceptions": False}
@@ -261,7 +266,7 @@ class RayExecutor:
         import ray
 
         if self._limiter is None:
-            actor = ray.remote(LockedLimiter).options(num_cpus=0, max_restarts=-1)
+            actor = ray.remote(DownloadLimiter).options(num_cpus=0, max_restarts=-1)
             self._limiter = RayLimiter(actor.remote(self.limits))
         return self._limiter
 
@@ -313,8 +318,5 @@ def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits,
     if kind == "local":
         return LocalExecutor(jobs, limits, retries)
     if kind == "ray":
-        from curate import colmap
-
-        return RayExecutor(ray_options, limits, colmap_cuda=bool(colmap.available()) and colmap.has_gpu(),
-                           retries=retries)
+        return RayExecutor(ray_options, limits, retries=retries)
     raise ExecutorError(f"--executor {kind!r}: choose local or ray")

@@ -16,6 +16,7 @@ machines never compare clocks):
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -37,10 +38,20 @@ class Limits:
             raise ValueError(f"invalid download limits: {self}")
 
 
+def _locked(method):
+    @functools.wraps(method)
+    def call(self, *args):
+        with self._lock:
+            return method(self, *args)
+
+    return call
+
+
 class DownloadLimiter:
-    """Token bucket plus leased slots. Not thread-safe by itself: callers serialise (actor, manager, lock)."""
+    """Token bucket plus leased slots; thread-safe (the manager's server and this process call it from threads)."""
 
     def __init__(self, limits: Limits, clock: Callable[[], float] = time.monotonic) -> None:
+        self._lock = threading.Lock()
         self.limits = limits
         self.clock = clock
         self.tokens = float(limits.burst)
@@ -56,6 +67,7 @@ class DownloadLimiter:
         self.stamp = now
         self.leases = {h: t for h, t in self.leases.items() if t > now}
 
+    @_locked
     def try_acquire(self, holder: str) -> float:
         """0.0 when `holder` may start now (it then holds a slot), else the seconds to wait before asking again.
 
@@ -77,6 +89,7 @@ class DownloadLimiter:
         self.starts.append(now)
         return 0.0
 
+    @_locked
     def renew(self, holder: str) -> bool:
         """Extend `holder`'s slot; False when it had already expired (it keeps downloading regardless)."""
         now = self.clock()
@@ -85,9 +98,11 @@ class DownloadLimiter:
         self.leases[holder] = now + self.limits.lease_s
         return True
 
+    @_locked
     def release(self, holder: str) -> None:
         self.leases.pop(holder, None)
 
+    @_locked
     def pause(self, seconds: float) -> None:
         """Nobody starts a download for `seconds` (extends, never shortens, a running pause)."""
         self.paused_until = max(self.paused_until, self.clock() + seconds)
@@ -96,44 +111,14 @@ class DownloadLimiter:
         """How often a holder renews its slot: well inside the lease."""
         return min(30.0, self.limits.lease_s / 3)
 
+    @_locked
     def stats(self) -> dict:
         return {"starts": list(self.starts), "holding": len(self.leases)}
 
 
-class LockedLimiter:
-    """A `DownloadLimiter` behind a lock, for threads of one process (and the manager's server)."""
-
-    def __init__(self, limits: Limits) -> None:
-        self._inner = DownloadLimiter(limits)
-        self._lock = threading.Lock()
-
-    def try_acquire(self, holder: str) -> float:
-        with self._lock:
-            return self._inner.try_acquire(holder)
-
-    def renew(self, holder: str) -> bool:
-        with self._lock:
-            return self._inner.renew(holder)
-
-    def release(self, holder: str) -> None:
-        with self._lock:
-            self._inner.release(holder)
-
-    def pause(self, seconds: float) -> None:
-        with self._lock:
-            self._inner.pause(seconds)
-
-    def renew_every(self) -> float:
-        return self._inner.renew_every()
-
-    def stats(self) -> dict:
-        with self._lock:
-            return self._inner.stats()
-
-
 @contextmanager
 def slot(limiter, holder: str, max_sleep_s: float = 5.0) -> Iterator[None]:
-    """Hold one download slot of `limiter` (any object with the `LockedLimiter` methods) for the block.
+    """Hold one download slot of `limiter` (any object with the `DownloadLimiter` methods) for the block.
 
     Sleeps in steps of at most `max_sleep_s` until granted, then renews the lease from a background
     thread so a long download keeps its slot while a killed worker loses it after ``lease_s``.

@@ -16,13 +16,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from curate.camera import DISTORTION, scale_intrinsics
 from curate.contact import write_html, write_png
 from curate.download import DownloadOptions, DownloadTask, fetch_video, invalidate
-from curate.executor import RayOptions, make_executor
+from curate.executor import RayOptions, console, make_executor
 from curate.frames import DONE, PART, FrameParams, FrameTask, extract_video
 from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_table
 from curate.intrinsics import IntrinsicsParams, IntrinsicsTask, estimate_video, read_frames, read_result
@@ -32,9 +31,6 @@ from curate.scenes import DetectParams, ShotTask, Thresholds, detect_video
 from curate.shots import decide, kept_bounds, read_rejects, unknown_rejects
 from curate.status import OK, RERUN
 from curate.util import atomic_write_json, read_json, sweep_tmp
-
-console = Console(stderr=True)
-
 
 CRIBS_K = (650.0, 650.0, 640.0, 360.0, 1280, 720)  # fx, fy, cx, cy at width, height: CribsTV's fixed camera
 
@@ -171,9 +167,11 @@ def download_stage(rows: list[ManifestRow], cfg: CurateConfig, ex) -> list[dict]
     if limiter is not None:
         atomic_write_json(cfg.data_dir / "report" / "downloads.json", download_report(limiter.stats(), cfg))
     for task, res in zip(tasks, results):
+        if res["status"] not in RERUN:
+            continue
         rec_path = cfg.videos_dir / f"{task.video_id}.json"
         prev = read_json(rec_path) or {}
-        if res["status"] in RERUN and prev.get("status") != OK:  # retried by the next run, like any transient
+        if prev.get("status") != OK:  # retried by the next run, like any transient failure
             _mark(rec_path, res, {**prev, "video_id": task.video_id})
     return results
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from curate.limiter import DownloadLimiter, Limits, LockedLimiter, slot
+from curate.limiter import DownloadLimiter, Limits, slot
 from tests.conftest import write_manifest
 from tests.curate.test_pipeline import curate, tables, url_rows
 
@@ -105,7 +105,7 @@ def test_bad_limits_are_refused():
 
 
 def test_slot_with_threads_never_exceeds_concurrency():
-    limiter = LockedLimiter(Limits(concurrent=2))
+    limiter = DownloadLimiter(Limits(concurrent=2))
     live, peak, lock = [0], [0], threading.Lock()
 
     def work(i: int) -> None:
