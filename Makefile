@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(BIN)/pip install --upgrade --quiet pip
 	$(BIN)/pip install --quiet -c constraints.txt -e ".[all,dev]"
 	$(BIN)/pip install --quiet --no-deps -c constraints.txt "scenedetect>=0.7,<0.8"
-	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, pycolmap, torch, torchvision, timm, kornia, scipy, h5py, ray; \
+	$(BIN)/python -c "import av, cv2, scenedetect, yt_dlp, pyarrow, pycolmap, torch, torchvision, timm, kornia, scipy, h5py, ray, tensorboard; \
 		print('kbr: environment ok, OpenCV', cv2.__version__, 'PySceneDetect', scenedetect.__version__)"
 	touch $@
 

@@ -268,7 +268,7 @@ def _config(manifest: Path, o: dict):
 def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
     from curate.executor import ExecutorError
     from curate.pipeline import OptionsChanged, console, run
-    from curate.report import print_summary, stats, write_report
+    from curate.report import print_summary
     from curate.util import LockError
 
     rows = _load(manifest)
@@ -276,7 +276,7 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
     _writable(cfg)
     outcome: dict = {}
     try:
-        videos, frames, scenes = run(rows, cfg, stages, outcome)
+        run(rows, cfg, stages, outcome)
     except OptionsChanged as e:  # nothing was deleted: the user chooses (--force, the old options, another root)
         for line in e.lines:
             typer.echo(f"error: {line}", err=True)
@@ -289,8 +289,7 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
         raise typer.Exit(2) from None
     except ExecutorError as e:
         raise _fail(str(e)) from None
-    s = stats(videos, frames, float(cfg.fps), scenes, repaired=outcome.get("repaired"))
-    write_report(s, cfg.data_dir)
+    s = outcome["stats"]  # report/stats.json, written by `run` while it held the dataset's lock
     print_summary(s, cfg.dataset, console, kind=cfg.kind, split_gap=cfg.split_gap)
     raise typer.Exit(_exit_status(rows, cfg, stages, s))
 

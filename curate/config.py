@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -25,6 +26,15 @@ IMAGE_FORMATS = ("jpg", "png")
 DEFAULT_TRIM_S = 300.0  # SlowTV: 5 min trimmed at each end (the authors' curation)
 
 
+def redact_url(text: str) -> str:
+    """``text`` with the password of any ``scheme://user:password@host`` in it replaced by ``***``.
+
+    ``index/config.json`` is world-readable in folders people share: a ``--proxy`` with credentials must not
+    land there.
+    """
+    return re.sub(r"(\w[\w+.-]*://[^/@:\s]*):[^/@\s]*@", r"\1:***@", text)
+
+
 class ConfigError(ValueError):
     """A setting of the run is invalid; the message is one line naming the option."""
 
@@ -37,6 +47,31 @@ def default_kind(manifest: Path) -> str:
 def fps_text(fps: float) -> str:
     """The sampling rate as stored in keys and config: ``"10"`` for 10.0, ``"7.5"`` otherwise."""
     return str(int(fps)) if float(fps).is_integer() else str(fps)
+
+
+# (option, attribute path, lowest, highest): the ranges the CLI's options also state (curate/cli.py); fields
+# without an option are named as the attribute
+_RANGES = (
+    ("--jobs", "jobs", 1, None), ("--keep", "keep", 1, None), ("--every", "every", 1, None),
+    ("--jpeg-quality", "jpeg_quality", 1, 100), ("--val-frac", "val_frac", 0, 1), ("--split-gap", "split_gap", 0, None),
+    ("--shot-train-frac", "shot_train_frac", 0, 1), ("--worker-retries", "worker_retries", 0, None),
+    ("min_seek_gap_s", "min_seek_gap_s", 0, None), ("encode_threads", "encode_threads", 1, None),
+    ("--detect-width", "detect.detect_width", 32, None), ("--shot-margin-s", "detect.margin_s", 0, None),
+    ("--threshold", "detect.threshold", 0, None), ("--min-shot-s", "thresholds.min_shot_s", 0, None),
+    ("--static-px", "thresholds.static_px", 0, None), ("--zoom-ratio", "thresholds.zoom_ratio", 0, 1),
+    ("--blur-var", "thresholds.blur_var", 0, None), ("--colmap-frames", "intrinsics.n_frames", 10, None),
+)
+
+
+def _check_range(option: str, value, lo, hi) -> None:
+    """Raise `ConfigError` unless ``value`` is None or a finite number in [lo, hi]."""
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{option} {value!r}: must be a finite number")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        bound = f"between {lo} and {hi}" if hi is not None else f">= {lo}"
+        raise ConfigError(f"{option} {value}: must be {bound}")
 
 
 @dataclass(frozen=True)
@@ -78,6 +113,11 @@ class CurateConfig:
 
     def __post_init__(self) -> None:
         """Check every value; the first problem raises `ConfigError`."""
+        for option, path, lo, hi in _RANGES:
+            value = self
+            for part in path.split("."):
+                value = getattr(value, part)
+            _check_range(option, value, lo, hi)
         if self.kind not in KINDS:
             raise ConfigError(f"--kind {self.kind!r}: choose {' or '.join(KINDS)}")
         if self.image_format not in IMAGE_FORMATS:
@@ -160,5 +200,7 @@ class CurateConfig:
         """The resolved settings as plain JSON types, with the command line that made them."""
         d = asdict(self)
         d["root"] = str(self.root)
-        d["argv"] = sys.argv
+        d["argv"] = [redact_url(a) for a in sys.argv]
+        if d["download"].get("proxy"):
+            d["download"]["proxy"] = redact_url(d["download"]["proxy"])
         return json.loads(json.dumps(d, default=str))

@@ -20,12 +20,12 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
 from multiprocessing.managers import BaseManager
-from typing import Protocol, TypedDict, TypeVar
+from typing import Protocol, TypeVar
 
 from rich.console import Console
 
 from curate.download.limiter import DownloadLimiter, Limits
-from curate.status import CRASHED, LOST
+from curate.status import CRASHED, LOST, StageResult
 
 GiB = 1 << 30
 EXECUTORS = ("local", "ray")
@@ -33,18 +33,6 @@ console = Console(stderr=True)  # the one the progress bars draw on (`curate.pip
 
 
 STAGES = ("download", "shots", "frames", "intrinsics")  # one name per stage: CLI, executor label, Ray key
-
-
-class _StageResultRequired(TypedDict):
-    video_id: str
-    status: str  # ``ok`` or a failure class (`curate.status`)
-    error: str | None
-
-
-class StageResult(_StageResultRequired, total=False):
-    """What a stage worker returns for one video; stages add their own keys (``n_frames``, ``fx``, ...)."""
-
-    cached: bool  # the committed result was reused, nothing was redone
 
 
 class Task(Protocol):
@@ -212,7 +200,7 @@ class LocalExecutor:
         """Native threads one task of `stage` may use: the machine shared among the jobs."""
         return max(1, (os.cpu_count() or 1) // max(1, self.jobs))
 
-    def limiter(self):
+    def limiter(self) -> SharedLimiter:
         """The download limiter every worker of this run shares."""
         if self._limiter is None:
             if self.jobs <= 1:

@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 
 from curate.index import FRAME_PART
 from curate.sampling import exact, grid_window, kept_blocks, shot_blocks
-from curate.status import OK, RERUN
+from curate.status import OK, RERUN, StageResult
 from curate.util import atomic_write_json, commit, read_json, tmp_name
 from curate.video import VideoError, duration, sample_displayed, upright, upright_size
 
@@ -175,7 +175,7 @@ def _write_images(task: FrameTask, info: dict | None = None) -> list[dict]:
     return rows
 
 
-def extract_video(task: FrameTask) -> dict:
+def extract_video(task: FrameTask) -> StageResult:
     """Run the frame stage for one video. Returns ``{video_id, status, error, n_frames, cached, repaired}``.
 
     ``repaired`` is None, or why the committed frames could not be reused (`verify`) and were redone.

@@ -143,6 +143,25 @@ def parse_row(raw: dict[str, str], line: int, base: Path) -> tuple[ManifestRow |
     return row, []
 
 
+def csv_rows(reader: csv.DictReader, path: Path, numbered: list[tuple[int, str]]):
+    """``(line, row)`` for each row of ``reader``, ``line`` the file's number of the row's first line.
+
+    ``numbered`` holds the file's line numbers of the lines the reader reads, so a quoted field over two lines
+    does not shift the numbers of later rows. A row the csv module cannot parse (an over-long field, a NUL
+    byte) raises ManifestError naming its line.
+    """
+    it = iter(reader)
+    while True:
+        first = min(reader.line_num, len(numbered) - 1)  # lines read so far: the header, earlier rows
+        try:
+            row = next(it)
+        except StopIteration:
+            return
+        except csv.Error as e:
+            raise ManifestError([f"{path}:{numbered[first][0]}: not a readable CSV row ({e})"]) from None
+        yield numbered[first][0], row
+
+
 def read_manifest(path: str | Path) -> list[ManifestRow]:
     """Read and validate a manifest; raise ManifestError listing every refused row."""
     path = Path(path)
@@ -174,7 +193,7 @@ def read_manifest(path: str | Path) -> list[ManifestRow]:
         raise ManifestError([f"{path}:{numbered[0][0]}: missing column(s): {', '.join(missing)}"])
     reader.fieldnames = header
     rows, problems, seen, folded = [], [], {}, {}
-    for (number, _), raw in zip(numbered[1:], reader):
+    for number, raw in csv_rows(reader, path, numbered):
         row, errors = parse_row(raw, number, path.parent)
         if row is not None and row.video_id in seen:
             errors = [f"duplicate video_id {row.video_id!r} (first on line {seen[row.video_id]})"]

@@ -30,6 +30,7 @@ from curate.intrinsics import colmap
 from curate.intrinsics.estimate import IntrinsicsTask, estimate_video, read_frames
 from curate.intrinsics.resolve import default_k
 from curate.manifest import ManifestRow
+from curate.report import stats, write_report
 from curate.shots.detect import detect_video
 from curate.state import plans
 from curate.status import OK, RERUN
@@ -239,17 +240,18 @@ def gpu_probe() -> bool:
 
 def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
         outcome: dict | None = None) -> tuple[pa.Table, pa.Table, pa.Table | None]:
-    """Run the named stages in pipeline order, then always rebuild the index (it is cheap).
+    """Run the named stages in pipeline order, then always rebuild the index (it is cheap) and the report.
 
-    The whole run holds ``<root>/<dataset>/.lock``; before any stage, frames extracted with other options
-    stop the run unless ``cfg.force``.
+    The whole run holds ``<root>/<dataset>/.lock``, up to and including the write of ``report/stats.json``;
+    before any stage, frames extracted with other options stop the run unless ``cfg.force``.
 
     Args:
         rows: the manifest rows.
         cfg: the run's settings.
         stages: names from `STAGES`; ``shots`` runs for CribsTV only.
         outcome: when given, filled with what the tables do not say: ``repaired``, the
-            ``{video_id, reason}`` of every committed video that failed its check and was redone.
+            ``{video_id, reason}`` of every committed video that failed its check and was redone, and
+            ``stats``, the run summary (`curate.report.stats`) written to ``report/stats.json``.
 
     Returns:
         The ``videos``, ``frames`` and (CribsTV) ``scenes`` tables as written.
@@ -279,6 +281,9 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
                                  if r.get("repaired")]
             finally:
                 ex.close()
+        tables = build_index(rows, cfg)
+        summary = stats(*tables[:2], float(cfg.fps), tables[2], repaired=repaired)
+        write_report(summary, cfg.data_dir)  # still under the lock, like every other file of the dataset
         if outcome is not None:
-            outcome["repaired"] = repaired
-        return build_index(rows, cfg)
+            outcome.update(repaired=repaired, stats=summary)
+        return tables

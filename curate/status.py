@@ -6,14 +6,29 @@ A *permanent* failure is not retried by the next run (unless ``--retry-failed``)
 from __future__ import annotations
 
 import re
+from typing import TypedDict
+
+
+class _StageResultRequired(TypedDict):
+    video_id: str
+    status: str  # ``ok`` or a failure class below
+    error: str | None
+
+
+class StageResult(_StageResultRequired, total=False):
+    """What a stage worker returns for one video; stages add their own keys (``n_frames``, ``fx``, ...)."""
+
+    cached: bool  # the committed result was reused, nothing was redone
+
 
 OK = "ok"
 LOST = "worker_lost"  # the worker process died (killed, out of memory) more often than the executor retries
 CRASHED = "worker_error"  # the worker function raised (a bug): reported, not retried within the run
 RERUN = frozenset({LOST, CRASHED})  # recorded by the executor, not the worker: a later run always redoes them
 CORRUPT_UPSTREAM = "corrupt_upstream"  # a URL whose file came corrupt in 3 fresh downloads (curate.download.fetch)
+LINK_LOCAL = "link_local"  # a URL host that resolves to a link-local address (curate.download.fetch)
 PERMANENT = frozenset({"unavailable", "private", "removed", "not_found", "format_missing", "age_restricted",
-                       "geo_blocked", "too_short", "no_shots", "live", CORRUPT_UPSTREAM})
+                       "geo_blocked", "too_short", "no_shots", "live", CORRUPT_UPSTREAM, LINK_LOCAL})
 TRANSIENT = frozenset({"rate_limited", "bot_check", "http_error", "timeout", "corrupt", "download_error",
                        "missing_file", "io_error", "shot_error", "not_detected", "not_extracted", "stale", *RERUN})
 LONG_BACKOFF = frozenset({"rate_limited", "bot_check"})

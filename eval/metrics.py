@@ -34,7 +34,15 @@ gets one KD-tree (scipy's ``cKDTree``, ``compact_nodes=False``: on clouds back-p
 answers queries far off the surface many times faster than scipy's default, with the same distances), and
 its query points are taken in that tree's own order, so that consecutive queries are neighbours in space and
 walk the same branches of the other tree. With ``chamfer`` every query is exact; without it the search stops at
-the largest F-Score threshold (20 cm), beyond which a point is a miss at every threshold.
+the largest F-Score threshold (20 cm), beyond which a point is a miss at every threshold. On several threads
+(``workers``, -1 = all cores) the two trees are built side by side and the queries of both directions, in
+chunks of ``QUERY_CHUNK`` consecutive points in tree order, go to whichever thread is free (scipy releases the
+GIL in both): one scipy call per direction would split its queries into equal halves, one of which may hold
+most of the costly points far off the other surface, and would build the trees one after the other.
+
+A per-pixel upper bound (``||P_i - T_i||``, both points of a pixel are in both clouds) was tried as
+``distance_upper_bound``: the same distances, but no faster on the benchmark's scenes (the first leaf a
+tree-ordered query visits already bounds it about as tightly), so there is one exact search.
 
 Cap on the points per cloud (``CLOUD_MAX_POINTS`` = 2**21 = 2,097,152): an image's query stride is
 ``max(stride, ceil(n_valid / max_points))`` (``cloud_stride``), so at most ``max_points`` points of each cloud are
@@ -46,6 +54,9 @@ DDAD (sparse LiDAR), and even a dense full-HD 1080x1920 map (2,073,600).
 """
 
 from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -153,6 +164,30 @@ def nn_distances(src: np.ndarray, dst: np.ndarray, workers: int = -1, upper_boun
     return dist
 
 
+QUERY_CHUNK = 8192  # queries per task when the search runs on several threads (see the module docstring)
+
+
+def search_threads(workers: int) -> int:
+    """The threads ``cloud_distances`` uses for ``workers`` (scipy's convention: -1 = all cores).
+
+    Args:
+        workers: -1 or a positive count.
+
+    Returns:
+        ``os.cpu_count()`` for -1, else ``workers``.
+    """
+    if workers == -1:
+        return os.cpu_count() or 1
+    if workers < 1:
+        raise ValueError(f"workers must be -1 (all cores) or >= 1, got {workers}")
+    return int(workers)
+
+
+def _query(other, pts: np.ndarray, idx: np.ndarray, bound: float) -> np.ndarray:
+    """Distances of ``pts[idx]`` to the tree ``other``, no farther than ``bound`` (one thread)."""
+    return other.query(pts[idx], k=1, workers=1, distance_upper_bound=bound)[0]
+
+
 def cloud_distances(pts_pred: np.ndarray, pts_target: np.ndarray, stride: int = 1, workers: int = -1,
                     exact: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Nearest-neighbour distances both ways between two clouds, querying every ``stride``-th point.
@@ -161,23 +196,40 @@ def cloud_distances(pts_pred: np.ndarray, pts_target: np.ndarray, stride: int = 
         pts_pred: (N, 3) predicted points.
         pts_target: (M, 3) target points.
         stride: query ``pts[::stride]`` of each cloud (against the full other cloud).
-        workers: KD-tree query threads (-1: all cores).
+        workers: threads (-1: all cores): the two trees are built side by side and the queries of both
+            directions are shared out in chunks of ``QUERY_CHUNK`` (the same distances on any count).
         exact: the exact distance of every query; False stops at 20 cm (farther points get ``inf``).
 
     Returns:
         (pred_nn, target_nn): float64 distances of ``pts_pred[::stride]`` to the target cloud and of
         ``pts_target[::stride]`` to the predicted cloud, in that order.
     """
-    trees = (_tree(pts_pred), _tree(pts_target))
+    threads = search_threads(workers)
     bound = np.inf if exact else CLOUD_BOUND_M * (1 + 1e-9)  # a hair above: no rounding drops a point inside
-    out = []
-    for pts, own, other in ((pts_pred, trees[0], trees[1]), (pts_target, trees[1], trees[0])):
-        order = own.indices  # the query points in their tree's order: neighbours in space follow each other
-        if stride > 1:
-            order = order[order % stride == 0]
-        dist = np.empty(-(-len(pts) // stride))
-        dist[order // stride] = other.query(pts[order], k=1, workers=workers, distance_upper_bound=bound)[0]
-        out.append(dist)
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    try:
+        # scipy builds and queries without the GIL: with threads the two builds, then the chunks, run side by side
+        trees = tuple(pool.map(_tree, (pts_pred, pts_target)) if pool else map(_tree, (pts_pred, pts_target)))
+        out, tasks = [], []
+        for pts, own, other in ((pts_pred, trees[0], trees[1]), (pts_target, trees[1], trees[0])):
+            order = own.indices  # the query points in their tree's order: neighbours in space follow each other
+            if stride > 1:
+                order = order[order % stride == 0]
+            dist = np.empty(-(-len(pts) // stride))
+            out.append(dist)
+            step = QUERY_CHUNK if pool else len(order)
+            chunks = [order[lo:lo + step] for lo in range(0, len(order), step)]
+            tasks += [(other, pts, idx, dist) for idx in chunks]
+
+        def run(task):
+            other, pts, idx, dist = task
+            dist[idx // stride] = _query(other, pts, idx, bound)
+
+        for _ in (pool.map(run, tasks) if pool else map(run, tasks)):
+            pass
+    finally:
+        if pool is not None:
+            pool.shutdown()
     return out[0], out[1]
 
 

@@ -47,7 +47,7 @@ class ScoreConfig:
         fallback: what a degenerate fit becomes: ``zero`` (scale = shift = 0, the prediction collapses to
             min_depth, as the authors' evaluator scores it) or ``median`` (median scaling). The image is flagged
             ``degenerate`` in the result either way.
-        cloud_workers: KD-tree query threads (-1: all cores).
+        cloud_workers: threads of the point-cloud search, tree builds and queries (-1: all cores).
         cloud_max_points: cap on the points queried per cloud: an image with more valid pixels is queried with
             stride ``max(cloud_stride, ceil(n_valid / cloud_max_points))`` (``eval.metrics.cloud_stride``);
             None = no cap. The default leaves every standard benchmark exact.

@@ -57,6 +57,7 @@ class AugConfig:
     araug_ref: tuple[int, int] | None = None  # reference shape of the resize (None: the dataset's network size)
     araug_eps: float = 0.8  # a crop is resized to at most this share of the reference's pixels
     araug_skip: str = "ref"  # batches not cropped: "ref" (fit to the reference's pixels) or "size" (network size)
+    photometric_on: str = "auto"  # where jitter/RandAugment/CutOut run: "loader", "device", "auto" (device on CUDA)
 
     @classmethod
     def from_dict(cls, section: dict) -> AugConfig:
@@ -136,25 +137,108 @@ def randaug_op(x: torch.Tensor, op: str, magnitude: float) -> torch.Tensor:
     raise ValueError(f"unknown RandAugment op {op!r}; choose from {RANDAUG_OPS}")
 
 
-def cutout(x: torch.Tensor, box: tuple[int, int, int, int], fill: str, rng: np.random.Generator) -> torch.Tensor:
-    """Fill a box ``(y0, x0, h, w)`` of every view with ``fill`` (one of :data:`FILL_MODES`): (N, 3, H, W)."""
+def cutout(x: torch.Tensor, box: tuple[int, int, int, int], fill: str, rng: np.random.Generator | None = None,
+           value: torch.Tensor | None = None) -> torch.Tensor:
+    """Fill a box ``(y0, x0, h, w)`` of every view with ``fill`` (one of :data:`FILL_MODES`): (N, 3, H, W).
+
+    ``colour`` and ``noise`` take their random values from ``value`` (:func:`fill_value`), or draw them from
+    ``rng``.
+    """
     _check_views(x)
     y0, x0, h, w = box
     x = x.clone()
+    if fill not in FILL_MODES:
+        raise ValueError(f"unknown fill {fill!r}; choose from {FILL_MODES}")
     if fill == "white":
         val = torch.ones(3, 1, 1)
     elif fill == "black":
         val = torch.zeros(3, 1, 1)
     elif fill == "grey":
         val = torch.full((3, 1, 1), 0.5)
-    elif fill == "colour":
-        val = torch.from_numpy(rng.random((3, 1, 1), dtype=np.float32))
-    elif fill == "noise":
-        val = torch.from_numpy(rng.random((3, h, w), dtype=np.float32))
     else:
-        raise ValueError(f"unknown fill {fill!r}; choose from {FILL_MODES}")
+        val = value if value is not None else fill_value(fill, box, rng)
     x[:, :, y0:y0 + h, x0:x0 + w] = val.to(x)
     return x
+
+
+def photometric_plan(cfg: AugConfig, rng: np.random.Generator, hw: tuple[int, int], fill: str | None = None,
+                     log: list[str] | None = None) -> list[tuple]:
+    """Draw one sample's colour jitter, RandAugment and CutOut (the probabilities of ``cfg``) without applying them.
+
+    The draws are the ones :func:`photometric` makes, in the same order, so applying the plan anywhere
+    (:func:`apply_photometric`: in a loader worker, or per batch on the training device) gives the same image.
+
+    Args:
+        cfg: augmentation settings.
+        rng: the sample's generator.
+        hw: (H, W) of the views the plan will be applied to (CutOut's box is drawn in it).
+        fill: the CutOut fill mode; drawn here when None.
+        log: when given, the names of the ops drawn are appended (``jitter``, ``randaug a+b+c``, ``cutout fill``).
+
+    Returns:
+        The ops in order: ``("jitter", b, c, s, h, order)``, ``("randaug", op, magnitude)``, ``("cutout", box,
+        fill, value)`` (``value``: the fill's colour or noise, a tensor, or None).
+    """
+    log = [] if log is None else log
+    plan: list[tuple] = []
+    if rng.random() < cfg.jitter:
+        plan.append(("jitter", rng.uniform(*cfg.brightness), rng.uniform(*cfg.contrast), rng.uniform(*cfg.saturation),
+                     rng.uniform(*cfg.hue), tuple(int(i) for i in rng.permutation(4))))
+        log.append("jitter")
+    if rng.random() < cfg.randaug:
+        ops = [RANDAUG_OPS[i] for i in rng.choice(len(RANDAUG_OPS), size=cfg.randaug_ops, replace=True)]
+        plan += [("randaug", op, rng.uniform(-1, 1)) for op in ops]
+        log.append("randaug " + "+".join(ops))
+    if rng.random() < cfg.cutout:
+        H, W = hw
+        h = max(1, int(H * rng.uniform(*cfg.cutout_frac)))
+        w = max(1, int(W * rng.uniform(*cfg.cutout_frac)))
+        box = (int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1)), h, w)
+        fill = fill or FILL_MODES[rng.integers(len(FILL_MODES))]
+        plan.append(("cutout", box, fill, fill_value(fill, box, rng)))
+        log.append(f"cutout {fill}")
+    return plan
+
+
+def fill_value(fill: str, box: tuple[int, int, int, int], rng: np.random.Generator) -> torch.Tensor | None:
+    """The random part of a CutOut fill: a colour (3, 1, 1) or noise (3, h, w); None for fixed fills."""
+    if fill == "colour":
+        return torch.from_numpy(rng.random((3, 1, 1), dtype=np.float32))
+    if fill == "noise":
+        return torch.from_numpy(rng.random((3, box[2], box[3]), dtype=np.float32))
+    return None
+
+
+def apply_photometric(x: torch.Tensor, plan: list[tuple]) -> torch.Tensor:
+    """Apply a :func:`photometric_plan` to the (N, 3, H, W) views of one sample, on their device."""
+    _check_views(x)
+    for op in plan:
+        if op[0] == "jitter":
+            x = color_jitter(x, *op[1:])
+        elif op[0] == "randaug":
+            x = randaug_op(x, op[1], op[2])
+        elif op[0] == "cutout":
+            x = cutout(x, op[1], op[2], value=op[3])
+        else:
+            raise ValueError(f"unknown photometric op {op[0]!r}")
+    return x
+
+
+def apply_batch(batch: dict) -> dict:
+    """Finish a batch whose photometric augmentations were deferred to the training device.
+
+    A batch from a loader with ``defer_photometric`` carries ``aug_plan`` (one :func:`photometric_plan` per
+    sample) instead of ``aug``, and 8-bit ``imgs``; this makes ``imgs`` float in [0, 1] and applies each plan to
+    its sample's views where ``imgs`` lives, and returns the batch with ``aug``. Any other batch is returned as
+    it is.
+    """
+    plans = batch.pop("aug_plan", None)
+    if plans is None:
+        return batch
+    if batch["imgs"].dtype == torch.uint8:  # 8-bit from the workers: the float image, to the bit
+        batch["imgs"] = batch["imgs"].float().div_(255)
+    batch["aug"] = torch.stack([apply_photometric(x, plan) for x, plan in zip(batch["imgs"], plans)])
+    return batch
 
 
 def photometric(x: torch.Tensor, cfg: AugConfig, rng: np.random.Generator, fill: str | None = None,
@@ -169,25 +253,7 @@ def photometric(x: torch.Tensor, cfg: AugConfig, rng: np.random.Generator, fill:
         log: when given, the names of the ops applied are appended (``jitter``, ``randaug a+b+c``, ``cutout fill``).
     """
     _check_views(x)
-    log = [] if log is None else log
-    if rng.random() < cfg.jitter:
-        x = color_jitter(x, rng.uniform(*cfg.brightness), rng.uniform(*cfg.contrast), rng.uniform(*cfg.saturation),
-                         rng.uniform(*cfg.hue), tuple(rng.permutation(4)))
-        log.append("jitter")
-    if rng.random() < cfg.randaug:
-        ops = [RANDAUG_OPS[i] for i in rng.choice(len(RANDAUG_OPS), size=cfg.randaug_ops, replace=True)]
-        for op in ops:
-            x = randaug_op(x, op, rng.uniform(-1, 1))
-        log.append("randaug " + "+".join(ops))
-    if rng.random() < cfg.cutout:
-        H, W = x.shape[-2:]
-        h = max(1, int(H * rng.uniform(*cfg.cutout_frac)))
-        w = max(1, int(W * rng.uniform(*cfg.cutout_frac)))
-        box = (int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1)), h, w)
-        fill = fill or FILL_MODES[rng.integers(len(FILL_MODES))]
-        x = cutout(x, box, fill, rng)
-        log.append(f"cutout {fill}")
-    return x
+    return apply_photometric(x, photometric_plan(cfg, rng, tuple(x.shape[-2:]), fill, log))
 
 
 # ------------------------------------------------------------------------------------------------ AR-Aug

@@ -159,6 +159,9 @@ class OptimConfig:
             total_iters=warmup_epochs)`` (cfg/kbr/default.yaml): during epoch e < warmup_epochs the factor is
             ``warmup_start + (1 - warmup_start) * e / warmup_epochs``. 0: off (then ``warmup_steps`` applies).
         warmup_start: the factor the epoch warm-up starts from.
+        accumulate: loader batches per optimizer step (gradient accumulation; the authors' Lightning
+            ``accumulate_grad_batches: 2``, cfg/kbr/default.yaml, for an effective batch of 8). Epochs stay
+            counted in loader batches, the schedule in optimizer steps (``ceil(batches / accumulate)`` per epoch).
         no_decay_norm_bias: no weight decay on biases and 1-D parameters (norms), timm's
             ``param_groups_weight_decay`` convention, which the authors get from ``create_optimizer_v2`` given
             the whole module (src/tools/parsers.py ``get_opt``). With a separate encoder learning rate they pass
@@ -177,6 +180,7 @@ class OptimConfig:
     warmup_epochs: float = 0.0
     warmup_start: float = 0.0
     no_decay_norm_bias: bool = False
+    accumulate: int = 1
 
     @classmethod
     def from_dict(cls, section: Mapping[str, Any]) -> OptimConfig:
@@ -246,12 +250,21 @@ class TrainConfig:
         amp: mixed precision on CUDA: ``bf16``, ``fp16`` or ``none`` (CPU always runs float32).
         log_every: steps between ``log.jsonl`` records.
         ckpt_every: steps between ``last.pt`` checkpoints.
+        tensorboard: write TensorBoard logs under ``RUN/tb`` (``train.runlog``).
+        tb_images_every: steps between TensorBoard image panels (0: none).
+        matmul: ``torch.set_float32_matmul_precision`` on CUDA: ``high`` (TF32 matmuls) as the authors'
+            trainer sets it (cfg/kbr/default.yaml ``matmul: 'high'``), or ``highest`` (true fp32).
+        cudnn_benchmark: let cuDNN pick the fastest convolution per shape, as the authors' ``benchmark: True``.
     """
 
     max_steps: int | None = None
     amp: str = "bf16"
     log_every: int = 20
     ckpt_every: int = 1000
+    tensorboard: bool = True
+    tb_images_every: int = 500
+    matmul: str = "high"
+    cudnn_benchmark: bool = True
 
     @classmethod
     def from_dict(cls, section: Mapping[str, Any] | None) -> TrainConfig:
@@ -316,12 +329,15 @@ def parse_override(text: str) -> tuple[list[str], object]:
 
 # ------------------------------------------------------------------------------------------- checking
 _CHOICES = {"model.depth.decoder": ("dispnet", "dpt"), "model.pose.head": ("conv", "linear"),
-            "train.amp": ("bf16", "fp16", "none"), "aug.araug_skip": ("ref", "size")}
+            "train.amp": ("bf16", "fp16", "none"),
+            "train.matmul": ("highest", "high", "medium"), "aug.araug_skip": ("ref", "size"),
+            "aug.photometric_on": ("auto", "loader", "device")}
 _AT_LEAST = {  # key -> smallest value it takes
     "seed": 0, "data.batch_size": 1, "data.workers": 0, "data.max_retries": 0, "data.val_batches": 1,
     "data.n_per_epoch.*": 1, "data.k_max.*": 1, "data.size": 1, "data.sizes.*": 1, "aug.randaug_ops": 0,
     "optim.epochs": 1, "optim.total_steps": 1, "optim.warmup_steps": 0, "optim.weight_decay": 0,
     "optim.encoder_lr_mult": 0, "optim.drop_gamma": 0, "optim.drop_epoch": 0, "optim.grad_clip": 0,
+    "optim.accumulate": 1, "train.tb_images_every": 0,
     "train.max_steps": 1, "train.log_every": 1, "train.ckpt_every": 1, "loss.smooth_weight": 0,
     "loss.ssim_alpha": 0, "model.depth.img_size": 1, "data.val_seed": 0, "aug.araug_ref": 32,
     "aug.araug_eps": 0.01, "aug.araug_scale": 0.01,

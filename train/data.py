@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 import torch
 from PIL import Image
 
-from train.augment import ARPlan, AugConfig, ar_plan, box_intrinsics, photometric, plan_box
+from train.augment import ARPlan, AugConfig, ar_plan, box_intrinsics, photometric, photometric_plan, plan_box
 from train.geometry import flip_intrinsics, scale_intrinsics
 
 # KBR's support-gap ranges: handheld video U{1..5}, CribsTV U{1..3}, driving k = 1.
@@ -78,7 +78,8 @@ class DatasetSpec:
 
 
 def load_image(path: Path, size: tuple[int, int], box: tuple[float, float, float, float] | None = None,
-               draft: bool = True, expect_hw: tuple[int, int] | None = None) -> tuple[torch.Tensor, tuple[int, int]]:
+               draft: bool = True, expect_hw: tuple[int, int] | None = None,
+               uint8: bool = False) -> tuple[torch.Tensor, tuple[int, int]]:
     """Decode an image, crop ``box`` out of it and resize the crop to ``size`` (h, w), in one antialiased resample.
 
     Pixel (u, v) of the result shows stored point ``((u + 0.5) * w / size_w + x0 - 0.5, ...)``: exactly what
@@ -92,9 +93,11 @@ def load_image(path: Path, size: tuple[int, int], box: tuple[float, float, float
         box: (y0, x0, h, w) in stored pixels (fractions allowed); None: the whole image.
         draft: allow reduced-scale JPEG decoding.
         expect_hw: the stored (height, width) the index records; a file of another size is an error.
+        uint8: return the 8-bit pixels (a quarter of the bytes to pass from a loader worker);
+            ``x.float() / 255`` is the float image, to the bit.
 
     Returns:
-        ((3, h, w) float32 in [0, 1], the stored (height, width)).
+        ((3, h, w) float32 in [0, 1], or uint8, the stored (height, width)).
 
     Raises:
         DataError: an unreadable file, or one whose size is not ``expect_hw``.
@@ -121,7 +124,8 @@ def load_image(path: Path, size: tuple[int, int], box: tuple[float, float, float
         raise
     except (OSError, ValueError) as e:
         raise DataError(f"{path}: cannot read image ({e})") from None
-    return torch.from_numpy(arr.copy()).permute(2, 0, 1).float().div_(255), (H, W)
+    x = torch.from_numpy(arr.copy()).permute(2, 0, 1)
+    return (x.contiguous() if uint8 else x.float().div_(255)), (H, W)
 
 
 class SupportDataset(torch.utils.data.Dataset):
@@ -143,6 +147,7 @@ class SupportDataset(torch.utils.data.Dataset):
     def __init__(self, spec: DatasetSpec, split: str = "train", aug: AugConfig | None = None,
                  fixed_supp: bool = False, require_K: bool = False, max_retries: int = 10):
         self.spec, self.split = spec, split
+        self.defer_photometric = False  # True: samples carry ``aug_plan`` instead of ``aug`` (the trainer sets it)
         self.aug = aug if aug is not None else AugConfig()
         self.fixed_supp, self.max_retries = fixed_supp, max_retries
         index = Path(spec.path) / "index" / "frames.parquet"
@@ -229,7 +234,8 @@ class SupportDataset(torch.utils.data.Dataset):
             ``imgs`` and ``aug`` (3, 3, h, w) (clean and augmented views), ``K`` (3, 3) at (h, w), ``has_K``,
             ``k``, ``retries``, ``row``, ``seed`` and ``meta``: ``video_id``, ``frame``, ``src_hw`` (stored size),
             ``box`` (y0, x0, h, w: the stored region shown), ``crop_hw``, ``out_hw``, ``ratio`` (AR-Aug label or
-            None) and ``augs`` (names of what was applied).
+            None) and ``augs`` (names of what was applied). With ``defer_photometric``, ``aug_plan`` (the
+            sample's :func:`train.augment.photometric_plan`) replaces ``aug`` and ``imgs`` are uint8 (0-255).
         """
         if isinstance(key, (int, np.integer)):
             index, seed, batch_seed = key, index_seed(key), None
@@ -242,20 +248,28 @@ class SupportDataset(torch.utils.data.Dataset):
         out_hw = tuple(plan.out_hw)
         boxes = [plan_box(self.stored_hw(r), plan, self.src_hw) for r in rows]
         imgs = torch.stack([load_image(self.spec.root / str(self.cols["path"][r]), out_hw, b, self.spec.draft,
-                                       self.stored_hw(r))[0] for r, b in zip(rows, boxes)])
+                                       self.stored_hw(r), uint8=self.defer_photometric)[0]
+                            for r, b in zip(rows, boxes)])
         K = box_intrinsics(self.K_stored(row), boxes[0], out_hw) if self.has_K[row] else torch.eye(3)
         augs = [] if plan.label is None else [f"araug {plan.label}"]
         if rng.random() < self.aug.flip:
             imgs = imgs.flip(-1)
             K = flip_intrinsics(K, out_hw[1])
             augs.append("flip")
-        aug = photometric(imgs, self.aug, rng, log=augs)
+        if self.defer_photometric:  # the same draws; applied per batch on the device (train.augment.apply_batch)
+            photo, aug = photometric_plan(self.aug, rng, out_hw, log=augs), None
+        else:
+            aug = photometric(imgs, self.aug, rng, log=augs)
         meta = {"video_id": str(self.cols["video_id"][row]), "frame": int(self.cols["frame"][row]),
                 "src_hw": list(self.stored_hw(row)), "box": [float(v) for v in boxes[0]],
                 "crop_hw": [int(boxes[0][2]), int(boxes[0][3])], "out_hw": list(out_hw), "ratio": plan.label,
                 "augs": augs}
-        return {"imgs": imgs, "aug": aug, "K": K, "has_K": bool(self.has_K[row]), "k": k, "retries": retries,
-                "row": row, "seed": int(seed), "meta": meta}
+        out = {"imgs": imgs, "aug": aug, "K": K, "has_K": bool(self.has_K[row]), "k": k, "retries": retries,
+               "row": row, "seed": int(seed), "meta": meta}
+        if aug is None:
+            del out["aug"]
+            out["aug_plan"] = photo
+        return out
 
     def spread(self, n: int, seed: int = 0) -> np.ndarray:
         """``n`` target indices spread over every video (all when ``n >= len(self)``), sorted.
@@ -354,7 +368,7 @@ def collate(items: list[dict]) -> dict:
 
     Returns:
         ``imgs``, ``aug`` (B, 3, 3, h, w), ``K`` (B, 3, 3), ``has_K``, ``k``, ``retries``, ``dataset`` (B,) and
-        ``meta`` (the samples' ``meta`` dicts).
+        ``meta`` (the samples' ``meta`` dicts); for deferred samples ``aug_plan`` (a list) instead of ``aug``.
 
     Raises:
         DataError: samples of different sizes (samples of one batch must share its batch seed).
@@ -362,7 +376,10 @@ def collate(items: list[dict]) -> dict:
     sizes = {tuple(it["imgs"].shape[-2:]) for it in items}
     if len(sizes) > 1:
         raise DataError(f"a batch mixes image sizes {sorted(sizes)}: its samples need one batch seed")
-    batch = {k: torch.stack([it[k] for it in items]) for k in ("imgs", "aug", "K")}
+    deferred = all("aug_plan" in it for it in items)
+    batch = {k: torch.stack([it[k] for it in items]) for k in (("imgs", "K") if deferred else ("imgs", "aug", "K"))}
+    if deferred:  # photometric augmentation happens on the training device (train.augment.apply_batch)
+        batch["aug_plan"] = [it["aug_plan"] for it in items]
     for k in ("has_K", "k", "retries", "dataset"):
         batch[k] = torch.tensor([it.get(k, 0) for it in items])
     batch["meta"] = [it.get("meta", {}) for it in items]

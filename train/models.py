@@ -534,13 +534,13 @@ class PoseNet(nn.Module):
         return T, K
 
 
-def create_depth_net(encoder: str = "convnext_base", decoder: str = DepthConfig.decoder, pretrained: bool = False,
+def create_depth_net(encoder: str, decoder: str = DepthConfig.decoder, pretrained: bool = False,
                      **kwargs) -> DepthNet:
-    """Factory for :class:`DepthNet` (timm-style)."""
+    """Factory for :class:`DepthNet` (timm-style); the configs' defaults live in ``train/configs/kbr.yaml`` only."""
     return DepthNet(encoder, decoder, pretrained, **kwargs)
 
 
-def create_pose_net(encoder: str = "convnext_tiny", pretrained: bool = False, **kwargs) -> PoseNet:
+def create_pose_net(encoder: str, pretrained: bool = False, **kwargs) -> PoseNet:
     """Factory for :class:`PoseNet`."""
     return PoseNet(encoder, pretrained, **kwargs)
 

@@ -24,7 +24,8 @@ def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, 
                  ssim_alpha: float = LossConfig.ssim_alpha, smooth_weight: float = LossConfig.smooth_weight,
                  automask: bool = LossConfig.automask, min_reproj: bool = LossConfig.min_reproj,
                  min_depth: float = DepthConfig.min_depth, max_depth: float = DepthConfig.max_depth,
-                 autocast: Callable = nullcontext, k_pair: str = "first") -> tuple[torch.Tensor, dict]:
+                 autocast: Callable = nullcontext, k_pair: str = "first",
+                 capture: dict | None = None) -> tuple[torch.Tensor, dict]:
     """The self-supervised objective on one batch.
 
     Args:
@@ -46,6 +47,9 @@ def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, 
         k_pair: with ``learn_K``, which pose-net pass gives K: ``first`` (the pair of the first support, as the
             authors' ``src/core/trainer.py: forward``, "use only the Ks predicted for the first support image")
             or ``mean`` (the mean over the supports).
+        capture: when a dict, it receives the first sample's full-scale views for the TensorBoard panel
+            (detached, on the CPU): ``target`` (3, H, W), ``disp`` (1, H, W), ``warped`` (the first support
+            warped to the target, 3, H, W) and ``automask`` (1, H, W, True where a warp won).
 
     Returns:
         (scalar loss, stats dict of floats).
@@ -80,8 +84,8 @@ def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, 
     for s, disp in enumerate(disps):
         disp = disp.float()
         _, depth = disp_to_depth(resize_like(disp, target), min_depth, max_depth)
-        reproj = torch.cat([photometric_error(warp(imgs[:, j], depth, poses[j - 1], K)[0], target, ssim_alpha)
-                            for j in range(1, N)], 1)
+        warped = [warp(imgs[:, j], depth, poses[j - 1], K)[0] for j in range(1, N)]
+        reproj = torch.cat([photometric_error(w, target, ssim_alpha) for w in warped], 1)
         if min_reproj:
             err, mask = min_reprojection(reproj, identity)
         else:  # average over supports (the automask still compares against the mean)
@@ -94,6 +98,9 @@ def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, 
         small = target if disp.shape[-2:] == target.shape[-2:] else F.interpolate(
             target, size=disp.shape[-2:], mode="bilinear", align_corners=False)
         smooth = smoothness(disp, small) * smooth_weight / 2**s
+        if capture is not None and s == 0:
+            capture.update(target=target[0].detach().cpu(), disp=resize_like(disp, target)[0].detach().cpu(),
+                           warped=warped[0][0].detach().float().cpu(), automask=mask[0].detach().cpu())
         total = total + photo + smooth
         photo_sum += float(photo.detach())
         smooth_sum += float(smooth.detach())
@@ -102,7 +109,8 @@ def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, 
     sig0 = disps[0].detach().float()
     stats = {"photo": photo_sum / n, "smooth": smooth_sum / n, "automask": mask_frac / n,
              "sigmoid": float(sig0.mean()), "sigmoid_std": float(sig0.std()),
-             "fx": float(K[:, 0, 0].detach().mean() / W), "fy": float(K[:, 1, 1].detach().mean() / H)}
+             "fx": float(K[:, 0, 0].detach().mean() / W), "fy": float(K[:, 1, 1].detach().mean() / H),
+             "cx": float(K[:, 0, 2].detach().mean() / W), "cy": float(K[:, 1, 2].detach().mean() / H)}
     return total / n, stats
 
 
@@ -121,11 +129,16 @@ class KBRModel(nn.Module):
         self.depth = build_depth_net(self.model_cfg.depth)
         self.pose = build_pose_net(self.model_cfg.pose)
         self.autocast: Callable = nullcontext
+        self.capture: dict | None = None  # set to {} before a forward pass to receive its panel views
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        """The objective on a batch of ``imgs``, ``aug`` and (optional) ``K``: (scalar loss, stats)."""
+        """The objective on a batch of ``imgs``, ``aug`` and (optional) ``K``: (scalar loss, stats).
+
+        With ``self.capture`` a dict, the pass also fills it (``compute_loss``'s ``capture``).
+        """
         m, lc = self.model_cfg, self.loss_cfg
         return compute_loss(self.depth, self.pose, batch["imgs"], batch["aug"], batch.get("K"),
                             learn_K=m.pose.learn_K, fwd_pose=m.pose.fwd_pose, ssim_alpha=lc.ssim_alpha,
                             smooth_weight=lc.smooth_weight, automask=lc.automask, min_reproj=lc.min_reproj,
-                            min_depth=m.depth.min_depth, max_depth=m.depth.max_depth, autocast=self.autocast)
+                            min_depth=m.depth.min_depth, max_depth=m.depth.max_depth, autocast=self.autocast,
+                            capture=self.capture)

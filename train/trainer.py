@@ -20,11 +20,10 @@ checkpoint), :func:`train_step` (one optimizer step), :func:`end_epoch` (score, 
 
 from __future__ import annotations
 
-import json
+import contextlib
 import math
 import os
 import random
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -34,7 +33,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from train.augment import AugConfig
+from train.augment import AugConfig, apply_batch
 from train.checkpoints import init_depth_weights, load_checkpoint
 from train.config import ConfigError, DataConfig, ModelConfig, OptimConfig, TrainConfig, check_config, save_config
 from train.data import N_PER_EPOCH, DataError, DatasetSpec, SupportDataset, _lookup, build_loader
@@ -51,6 +50,7 @@ from train.distributed import (
 from train.models import check_encoders, format_param_counts, param_counts
 from train.monitor import CollapseMonitor, validation_spread
 from train.objective import KBRModel
+from train.runlog import RunLog
 
 CKPT_FORMAT = 1
 
@@ -234,7 +234,8 @@ def validate(model: KBRModel, datasets: list[SupportDataset], data: DataConfig, 
 def new_state() -> dict:
     """Fresh loop counters: what a checkpoint holds besides modules, optimisation state and RNG states.
 
-    ``epoch`` counts the epochs completed and ``batch_in_epoch`` the steps done of the next one; the 1-based
+    ``epoch`` counts the epochs completed and ``batch_in_epoch`` the loader batches (micro-batches
+    under ``optim.accumulate``) done of the next one, ``step`` the optimizer steps; the 1-based
     epoch users see is :func:`current_epoch`.
     """
     return {"step": 0, "epoch": 0, "batch_in_epoch": 0, "best": math.inf, "skipped": 0}
@@ -295,6 +296,9 @@ def build_run(cfg: dict, device: torch.device, total: int, drop_at: int) -> Run:
     oc, tc = OptimConfig.from_dict(cfg["optim"]), TrainConfig.from_dict(cfg.get("train"))
     model = KBRModel(cfg).to(device)
     amp = tc.amp if device.type == "cuda" else "none"
+    if device.type == "cuda":  # the authors' trainer: matmul 'high' (TF32) and cudnn benchmark
+        torch.set_float32_matmul_precision(tc.matmul)
+        torch.backends.cudnn.benchmark = tc.cudnn_benchmark
     if amp in ("bf16", "fp16"):
         dtype = torch.bfloat16 if amp == "bf16" else torch.float16
         model.autocast = lambda: torch.autocast("cuda", dtype=dtype)
@@ -322,6 +326,10 @@ def resume_run(run: Run, path: Path) -> None:
     if "optimizer" not in ck:
         raise ConfigError(f"{path}: holds weights only, not a training state to resume from")
     was = ck.get("schedule")
+    if was is not None and was.get("accumulate", 1) != run.optim.accumulate:
+        raise ConfigError(f"{path}: the run accumulates {was.get('accumulate', 1)} batches per step but this "
+                          f"config says optim.accumulate={run.optim.accumulate}: resume with the run's settings "
+                          f"({path.parent / 'config.yaml'}), or start over with --no-resume")
     if was is not None and (was["total"], was["drop_at"]) != (run.total, run.drop_at):
         raise ConfigError(f"{path}: the run's LR schedule is {was['total']} steps (drop at {was['drop_at']}) but "
                           f"this config makes it {run.total} (drop at {run.drop_at}): resume with the run's "
@@ -347,7 +355,8 @@ def save_run(run: Run, path: Path) -> None:
                                "model": {"depth": run.model.depth.state_dict(), "pose": run.model.pose.state_dict()},
                                "optimizer": run.optimizer.state_dict(), "scheduler": run.scheduler.state_dict(),
                                "scaler": run.scaler.state_dict(), "rng": rngs,
-                               "schedule": {"total": run.total, "drop_at": run.drop_at}, **run.state})
+                               "schedule": {"total": run.total, "drop_at": run.drop_at,
+                                            "accumulate": run.optim.accumulate}, **run.state})
 
 
 def save_weights(run: Run, path: Path, score: float | None = None) -> None:
@@ -363,26 +372,42 @@ def save_weights(run: Run, path: Path, score: float | None = None) -> None:
                                "epoch": current_epoch(run.state), "score": score})
 
 
-def train_step(run: Run, batch: dict) -> tuple[float, dict]:
-    """One optimizer step on a batch (already on the device).
+def train_step(run: Run, batches: dict | Sequence[dict]) -> tuple[float, dict]:
+    """One optimizer step on ``optim.accumulate`` micro-batches (already on the device), or on one batch.
+
+    Gradient accumulation as PyTorch Lightning's ``accumulate_grad_batches`` (the authors' 2,
+    cfg/kbr/default.yaml): each micro-batch's loss is divided by ``optim.accumulate`` and back-propagated at
+    once (so only one graph is alive), the gradients add up, and the optimizer steps once. Under DDP the
+    gradients are all-reduced only on the last micro-batch (``no_sync`` before it). At an epoch's end fewer
+    micro-batches may be left; they still make a step, with the same divisor (as Lightning).
 
     A loss that is not finite on any process is never trained on: the step is skipped and counted in
     ``state["skipped"]``; the scheduler and the counters advance either way.
 
     Args:
         run: the run.
-        batch: ``imgs``, ``aug`` and ``K`` of one batch.
+        batches: the micro-batches of this step (``imgs``, ``aug`` and ``K`` each), or one batch.
 
     Returns:
-        (the loss averaged over processes, the objective's stats).
+        (the loss averaged over micro-batches and processes, the objective's stats averaged over micro-batches).
     """
-    loss, stats = run.ddp(batch)
-    finite = all_reduce_min(torch.isfinite(loss.detach()).float())
+    batches = [batches] if isinstance(batches, dict) else list(batches)
     run.optimizer.zero_grad(set_to_none=True)
-    if finite.item() < 1:
+    losses, stats_all, finite = [], [], True
+    for i, batch in enumerate(batches):
+        last = i == len(batches) - 1
+        sync = contextlib.nullcontext() if last or not hasattr(run.ddp, "no_sync") else run.ddp.no_sync()
+        with sync:
+            loss, stats = run.ddp(batch)
+            ok = all_reduce_min(torch.isfinite(loss.detach()).float()).item() >= 1
+            finite = finite and ok
+            if finite:
+                run.scaler.scale(loss / run.optim.accumulate).backward()
+        losses.append(loss.detach().float())
+        stats_all.append(stats)
+    if not finite:
         run.state["skipped"] += 1
     else:
-        run.scaler.scale(loss).backward()
         if run.optim.grad_clip:
             run.scaler.unscale_(run.optimizer)
             torch.nn.utils.clip_grad_norm_(run.model.parameters(), run.optim.grad_clip)
@@ -390,8 +415,9 @@ def train_step(run: Run, batch: dict) -> tuple[float, dict]:
         run.scaler.update()
     run.scheduler.step()
     run.state["step"] += 1
-    run.state["batch_in_epoch"] += 1
-    return float(all_reduce_mean(loss.detach().float().clone())), stats
+    run.state["batch_in_epoch"] += len(batches)
+    stats = {k: float(np.mean([s[k] for s in stats_all if k in s])) for k in stats_all[0]}
+    return float(all_reduce_mean(torch.stack(losses).mean().clone())), stats
 
 
 def end_epoch(run: Run, val_sets: list[SupportDataset], epoch_losses: list[float], epoch_done: bool,
@@ -435,59 +461,6 @@ def end_epoch(run: Run, val_sets: list[SupportDataset], epoch_losses: list[float
     save_run(run, out / "last.pt")
     if better:
         save_weights(run, out / "best.pt", run.state["best"])
-
-
-class RunLog:
-    """Rank 0's ``log.jsonl`` and progress bar; with no path and no progress, every method is a no-op.
-
-    Args:
-        path: the JSONL file (appended to), or None.
-        total: steps of the run (for the progress bar).
-        done: steps already done (for the progress bar).
-        progress: show a rich progress bar.
-        epochs: epochs of the schedule (the bar shows ``epoch e/epochs``).
-    """
-
-    def __init__(self, path: Path | None, total: int, done: int, progress: bool, epochs: int = 0):
-        self.epochs = epochs
-        self.file = open(path, "a") if path is not None else None
-        self.bar = self.task = None
-        if progress:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self.bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-                                TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False)
-            self.task = self.bar.add_task("train", total=total, completed=done, info="")
-            self.bar.start()
-
-    def write(self, rec: dict) -> None:
-        """Append one JSON record."""
-        if self.file is not None:
-            self.file.write(json.dumps(rec) + "\n")
-            self.file.flush()
-
-    def warn(self, warning: dict | None, epoch: int) -> None:
-        """Record a ``train.monitor`` warning (with its epoch) and print it to stderr; None is a no-op."""
-        if warning is None or (self.file is None and self.bar is None):
-            return
-        self.write({**warning, "epoch": epoch})
-        print(f"warning: {warning['message']}", file=sys.stderr, flush=True)
-
-    def step(self, rec: dict, every: int) -> None:
-        """Log a step's record (the first and every ``every``-th) and advance the progress bar."""
-        if rec["step"] % every == 0 or rec["step"] == 1:
-            self.write(rec)
-        if self.bar is not None:
-            self.bar.update(self.task, completed=rec["step"],
-                            info=f"epoch {rec['epoch']}/{self.epochs} loss {rec['loss']:.4f} "
-                                 f"{rec['samples_per_s']:.1f} img/s")
-
-    def close(self) -> None:
-        """Stop the progress bar and close the file."""
-        if self.bar is not None:
-            self.bar.stop()
-        if self.file is not None:
-            self.file.close()
 
 
 # ----------------------------------------------------------------------------------------------- fit
@@ -534,15 +507,22 @@ def fit(cfg: dict, data: Sequence[str | Path], out: str | Path, device: str = "a
     is_main = rank == 0
 
     train_sets = build_datasets(cfg, data, "train")
+    ac = aug_config(cfg)
+    defer = ac.photometric_on == "device" or (ac.photometric_on == "auto" and dev.type == "cuda")
+    for s in train_sets:  # photometric augmentation per batch on the device: loader workers only decode and crop
+        s.defer_photometric = defer
     val_sets = build_datasets(cfg, data, "val") if is_main else []
     n_per = [s.spec.n_per_epoch for s in train_sets]
-    loader = build_loader(train_sets, n_per, dc.batch_size, dc.workers, aug_config(cfg), seed, rank, world,
+    loader = build_loader(train_sets, n_per, dc.batch_size, dc.workers, ac, seed, rank, world,
                           pin_memory=dev.type == "cuda")
-    steps_per_epoch = len(loader.batch_sampler)
-    if steps_per_epoch == 0:
+    batches_per_epoch = len(loader.batch_sampler)
+    if batches_per_epoch == 0:
         raise ConfigError(f"an epoch has no batch: n_per_epoch {n_per} with batch_size {dc.batch_size} x "
                           f"{world} processes")
-    total, drop_at = OptimConfig.from_dict(cfg["optim"]).schedule(steps_per_epoch)
+    oc = OptimConfig.from_dict(cfg["optim"])
+    accumulate = oc.accumulate
+    steps_per_epoch = math.ceil(batches_per_epoch / accumulate)  # optimizer steps (Lightning also steps on a rest)
+    total, drop_at = oc.schedule(steps_per_epoch)
     stop = min(tc.max_steps or total, total)
     epochs = math.ceil(total / steps_per_epoch)
 
@@ -571,8 +551,10 @@ def fit(cfg: dict, data: Sequence[str | Path], out: str | Path, device: str = "a
         out.mkdir(parents=True, exist_ok=True)
         save_config({**cfg, "resolved": {"data": [str(p) for p in data], "device": str(dev), "world_size": world,
                                          "total_steps": total, "drop_at": drop_at, "stop_at": stop,
-                                         "steps_per_epoch": steps_per_epoch, "epochs": epochs}}, out / "config.yaml")
-    log = RunLog(out / "log.jsonl" if is_main else None, stop, run.state["step"], progress and is_main, epochs)
+                                         "steps_per_epoch": steps_per_epoch, "batches_per_epoch": batches_per_epoch,
+                                         "accumulate": accumulate, "epochs": epochs}}, out / "config.yaml")
+    log = RunLog(out / "log.jsonl" if is_main else None, stop, run.state["step"], progress and is_main, epochs,
+                 tb=out / "tb" if is_main and tc.tensorboard else None)
     t0 = time.perf_counter()
     epoch_losses, last_loss, rate = [], float("nan"), 0.0
     monitor = CollapseMonitor()  # a collapsed depth net still lowers the loss: say so in the log and summary
@@ -582,18 +564,32 @@ def fit(cfg: dict, data: Sequence[str | Path], out: str | Path, device: str = "a
             loader.batch_sampler.set_epoch(run.state["epoch"], run.state["batch_in_epoch"])
             loader.generator = torch.Generator().manual_seed(seed * 1000 + run.state["epoch"])
             tick = time.perf_counter()
+            micro: list[dict] = []
+            wait, since = 0.0, tick  # seconds of this step spent waiting for the loader; since the last batch
+            left = batches_per_epoch - run.state["batch_in_epoch"]  # micro-batches this epoch still has
             for batch in loader:
-                batch = _to(batch, dev)
-                last_loss, stats = train_step(run, batch)
+                wait += time.perf_counter() - since
+                micro.append(apply_batch(_to(batch, dev)))
+                left -= 1
+                if len(micro) < accumulate and left > 0:
+                    since = time.perf_counter()
+                    continue
+                panel_step = is_main and log.tb is not None and tc.tb_images_every > 0 and (
+                    (run.state["step"] + 1) % tc.tb_images_every == 0 or run.state["step"] == 0)
+                run.model.capture = {} if panel_step else None
+                last_loss, stats = train_step(run, micro)
+                capture, run.model.capture = run.model.capture, None
                 if math.isfinite(last_loss):
                     epoch_losses.append(last_loss)
                 now = time.perf_counter()
-                rate = batch["imgs"].shape[0] * world / max(now - tick, 1e-9)
-                tick = now
+                rate = sum(b["imgs"].shape[0] for b in micro) * world / max(now - tick, 1e-9)
                 rec = {"step": run.state["step"], "epoch": current_epoch(run.state), "loss": last_loss, **stats,
-                       "lr": run.scheduler.get_last_lr()[-1], "samples_per_s": rate, "skipped": run.state["skipped"],
-                       "hw": list(batch["imgs"].shape[-2:]), "time_s": now - t0}
+                       "lr": run.scheduler.get_last_lr()[-1], "samples_per_s": rate,
+                       "data_wait": wait / max(now - tick, 1e-9), "skipped": run.state["skipped"],
+                       "hw": list(micro[-1]["imgs"].shape[-2:]), "time_s": now - t0}
+                tick, micro, wait = now, [], 0.0
                 log.step(rec, tc.log_every)
+                log.image(run.state["step"], capture)
                 log.warn(monitor.train_step(run.state["step"], stats.get("automask")), current_epoch(run.state))
                 if run.state["step"] % tc.ckpt_every == 0:
                     save_run(run, last)
@@ -601,7 +597,8 @@ def fit(cfg: dict, data: Sequence[str | Path], out: str | Path, device: str = "a
                     on_step(run.state["step"], rec)
                 if run.state["step"] >= stop:
                     break
-            epoch_done = run.state["batch_in_epoch"] >= steps_per_epoch
+                since = time.perf_counter()  # logging and checkpoints are not loader waits
+            epoch_done = run.state["batch_in_epoch"] >= batches_per_epoch
             if epoch_done or run.state["step"] >= stop:
                 end_epoch(run, val_sets, epoch_losses, epoch_done, log, out, monitor)
                 if epoch_done:

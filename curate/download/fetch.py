@@ -16,6 +16,7 @@ import functools
 import os
 import random
 import shutil
+import socket
 import tempfile
 import time
 import uuid
@@ -23,11 +24,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from urllib.parse import urlparse
 
 from curate.download.limiter import Limits, slot
-from curate.manifest import ManifestRow
-from curate.status import CORRUPT_UPSTREAM, LONG_BACKOFF, OK, classify, is_permanent
-from curate.util import atomic_write_json, file_stamp, read_json, sha256_file
+from curate.manifest import ManifestRow, link_local
+from curate.status import CORRUPT_UPSTREAM, LINK_LOCAL, LONG_BACKOFF, OK, StageResult, classify, is_permanent
+from curate.util import atomic_write_json, commit, file_stamp, read_json, sha256_file
 from curate.video import VideoError, probe
 
 # itag 136 is YouTube's 1280x720 H.264 video-only stream, the one the paper used; then any 720p H.264
@@ -197,10 +199,34 @@ def _private_ydl() -> type:
     return PrivateYoutubeDL
 
 
+def link_local_target(url: str) -> str | None:
+    """The link-local address (169.254.0.0/16, fe80::/10) that ``url``'s host name resolves to, if any.
+
+    The manifest already refuses such addresses written out (`curate.manifest.link_local`); this catches a
+    name that resolves to one (``metadata.google.internal``, wildcard DNS like ``*.nip.io``). A name that does
+    not resolve here is left to yt-dlp (it may go through ``--proxy``). Redirects are not checked.
+    """
+    host = urlparse(url).hostname
+    if not host:
+        return None
+    try:
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError):
+        return None
+    for *_, sockaddr in infos:
+        address = str(sockaddr[0]).split("%")[0]
+        if link_local(address):
+            return address
+    return None
+
+
 def _attempt(row: ManifestRow, opts: DownloadOptions, work: Path) -> tuple[str, str | None, dict]:
     """One yt-dlp run. Returns (status, error, facts) where facts hold the file and format on success."""
     import yt_dlp
 
+    if (address := link_local_target(row.url)) is not None:
+        return LINK_LOCAL, (f"{urlparse(row.url).hostname} resolves to the link-local address {address} "
+                            "(cloud metadata services): refused"), {}
     log = _Log()
     work.mkdir(parents=True, exist_ok=True)
     try:
@@ -260,7 +286,7 @@ def _local(task: DownloadTask, prev: dict) -> dict:
     return _finish(rec, file)
 
 
-def fetch_video(task: DownloadTask) -> dict:
+def fetch_video(task: DownloadTask) -> StageResult:
     """Make sure one manifest row's video is on disk and verified; write and return its record."""
     row, opts = task.row, task.options
     rec_path = task.videos_dir / f"{row.video_id}.json"
@@ -298,9 +324,9 @@ def _download(task: DownloadTask, prev: dict) -> dict:
             return rec
         time.sleep(delay)
     file = task.videos_dir / f"{row.video_id}{facts['file'].suffix}"
-    facts["file"].replace(file)
+    commit(facts["file"], file)  # synced before its record (committed by the caller) can say it is there
     if facts["info_json"].is_file():
-        facts["info_json"].replace(task.videos_dir / f"{row.video_id}.info.json")
+        commit(facts["info_json"], task.videos_dir / f"{row.video_id}.info.json")
     shutil.rmtree(work, ignore_errors=True)
     rec.update(file=file.name, format_id=facts["format_id"])
     rec = _finish(rec, file)

@@ -44,6 +44,7 @@ from curate.intrinsics.camera import (
 )
 from curate.intrinsics.plan import IntrinsicsParams, retry_plan
 from curate.intrinsics.windows import Row, candidate_windows, motion_score, select_windows, spread, thumbnail
+from curate.status import StageResult
 from curate.util import TMP_MARK, atomic_write_json, read_json, tmp_name
 
 RESULT = "intrinsics.json"
@@ -269,7 +270,7 @@ def _prepare(task: IntrinsicsTask, wdir: Path, names: list[str], seed: int) -> t
     return db, None
 
 
-def estimate_video(task: IntrinsicsTask) -> dict:
+def estimate_video(task: IntrinsicsTask) -> StageResult:
     """Estimate one video's intrinsics; never raises, failures are status values.
 
     Returns:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from curate.manifest import SAFE_ID, ManifestError
+from curate.manifest import SAFE_ID, ManifestError, csv_rows
 from curate.shots.detect import Thresholds, verdict
 
 REJECT_COLUMNS = ("video_id", "scene", "reason")
@@ -18,9 +18,15 @@ REJECT_COLUMNS = ("video_id", "scene", "reason")
 def read_rejects(path: Path) -> dict[tuple[str, int], str]:
     """``video_id,scene,reason`` rows -> {(video_id, scene): reason}; bad rows raise ManifestError."""
     try:
-        lines = [ln for ln in path.read_text(encoding="utf-8-sig").splitlines()]
+        data = path.read_bytes()
     except OSError as e:
         raise ManifestError([f"{path}: cannot read rejects file ({e.strerror or e})"]) from None
+    try:
+        lines = data.decode("utf-8-sig").splitlines()
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        raise ManifestError([f"{path}:{line}: not UTF-8 text (byte 0x{data[e.start]:02x}); save the rejects file "
+                             "as UTF-8"]) from None
     numbered = [(i, ln) for i, ln in enumerate(lines, start=1) if ln.strip() and not ln.lstrip().startswith("#")]
     if not numbered:
         return {}
@@ -30,7 +36,7 @@ def read_rejects(path: Path) -> dict[tuple[str, int], str]:
         raise ManifestError([f"{path}:{numbered[0][0]}: missing column(s): {', '.join(missing)}"])
     reader.fieldnames = header
     out, problems = {}, []
-    for (line, _), raw in zip(numbered[1:], reader):
+    for line, raw in csv_rows(reader, path, numbered):
         vid, scene = (raw.get("video_id") or "").strip(), (raw.get("scene") or "").strip()
         if not SAFE_ID.match(vid):
             problems.append(f"{path}:{line}: video_id {vid!r} is not a safe file name")

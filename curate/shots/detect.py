@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from curate.sampling import Tick, shot_ticks
-from curate.status import RERUN
+from curate.status import RERUN, StageResult
 from curate.util import atomic_write_bytes, atomic_write_json, read_json
 
 ANALYSIS_WIDTH = 320
@@ -308,7 +308,7 @@ def measure(path: Path, shots: list[tuple[float, float]], p: DetectParams, thumb
     return per
 
 
-def detect_video(task: ShotTask) -> dict:
+def detect_video(task: ShotTask) -> StageResult:
     """Detect and measure one video's shots; writes `task.out`; returns a status value, never raises.
 
     Also draws the score strip ``task.thumbs / "scores.png"`` for the contact sheet.

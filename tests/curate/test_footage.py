@@ -99,6 +99,29 @@ def test_truncated_tour_is_corrupt_in_cribstv(tmp_path):
     assert set(ft.column("video_id").to_pylist()) == {"full"}
 
 
+def test_tour_less_than_1s_short_of_its_header_stays_ok(tmp_path):
+    """Within the 1 s tolerance (`truncation_tolerance_s`) a file that ends a little early is not truncated."""
+    full, _ = render_tour(tmp_path / "tour.mp4", [Shot("pan", 60), Shot("pan", 60), Shot("pan", 60), Shot("pan", 60)],
+                          fps=30, seed=5)
+    near = truncate(full.path, tmp_path / "near.mp4", 0.97)
+    assert probe(near).duration_s == pytest.approx(8.0)
+    decoded: list[int] = []
+    with av.open(str(near)) as c:  # plain PyAV: where decoding of the cut file really stops
+        try:
+            for f in c.decode(c.streams.video[0]):
+                decoded.append(read_code(f.to_ndarray(format="rgb24")))
+        except av.error.FFmpegError:  # the cut packet
+            pass
+    end_s = (max(decoded) + 1) / 30
+    assert 7.0 < end_s < 7.9, end_s  # short of its header, but by less than 1 s
+    manifest = write_manifest(tmp_path / "cribstv_near.csv", [{"video_id": "near", "path": str(near),
+                                                              "category": "indoor"}])
+    res = curate("all", manifest, "--root", tmp_path / "d")
+    assert res.exit_code == 0, res.output
+    assert statuses(tmp_path / "d", "cribstv_near") == {"near": "ok"}
+    frames = rows_of(tmp_path / "d", "cribstv_near", "near")
+    check_displayed(tmp_path / "d", frames, {c: c / 30 for c in decoded})
+
 def test_slowtv_truncation_inside_the_end_trim_is_corrupt(tmp_path, videos):
     src = videos["v25"].path  # 40 s, header first
     cut = truncate(src, tmp_path / "cut.mp4", 0.75)  # decodes to about 30 s; the kept frames end at 25 s
@@ -254,6 +277,7 @@ def test_h264_with_b_frames_in_avi(tmp_path):
 CLIPS = {  # video_id: (file, render_clip arguments, vcodec)
     "mpeg4_avi": ("mpeg4.avi", {"codec": "mpeg4", "bframes": 2}, "mpeg4"),
     "msmpeg4_avi": ("msmpeg4.avi", {"codec": "msmpeg4v2"}, "msmpeg4v2"),
+    "divx3_avi": ("divx3.avi", {"codec": "msmpeg4"}, "msmpeg4"),  # MS-MPEG4 v3 (fourcc MP43, DivX 3)
     "mjpeg_avi": ("mjpeg.avi", {"codec": "mjpeg"}, "mjpeg"),
     "cinepak_avi": ("cinepak.avi", {"codec": "cinepak"}, "cinepak"),
     "odd_mp4": ("odd.mp4", {"size": (322, 182)}, "h264"),

@@ -203,3 +203,65 @@ def test_private_cookies_copy_is_0600_and_deleted_even_on_failure(tmp_path):
         assert open(copy, "rb").read() == cookies.read_bytes() and copy != str(cookies)
         raise RuntimeError("the download failed")
     assert not os.path.exists(copy)
+
+
+def test_a_row_the_csv_module_cannot_read_is_one_line(tmp_path):
+    m = tmp_path / "big.csv"
+    m.write_text("video_id,url,category\nabc,https://e.com/abc,natural\nabd,https://e.com/" + "x" * 140_000
+                 + ",natural\n")
+    refused(curate("validate", m), "big.csv:3: not a readable CSV row", "field larger than field limit")
+
+
+def test_a_quoted_field_over_two_lines_keeps_later_line_numbers(tmp_path):
+    m = tmp_path / "multi.csv"
+    m.write_text('video_id,url,category,subcategory\nabc,https://e.com/abc,natural,"two\nlines"\n'
+                 "bad id,https://e.com/x,natural,\n")
+    refused(curate("validate", m), "multi.csv:4: video_id 'bad id' is not a safe file name")
+
+
+def test_rejects_file_not_utf8_names_the_line(tmp_path):
+    from curate.manifest import ManifestError
+    from curate.shots.decide import read_rejects
+
+    p = tmp_path / "r.csv"
+    p.write_bytes(b"video_id,scene,reason\nabc,3,caf\xe9\n")
+    with pytest.raises(ManifestError) as e:
+        read_rejects(p)
+    assert e.value.problems == [f"{p}:2: not UTF-8 text (byte 0xe9); save the rejects file as UTF-8"]
+
+
+def test_proxy_password_never_reaches_config_json(tmp_path, monkeypatch):
+    import json
+
+    from curate.config import CurateConfig
+    from curate.download.fetch import DownloadOptions
+
+    proxy = "http://user:s3cret-pw@proxy.example:3128"
+    monkeypatch.setattr("sys.argv", ["kbr", "curate", "all", "m.csv", "--proxy", proxy])
+    d = CurateConfig(root=tmp_path, download=DownloadOptions(proxy=proxy)).to_dict()
+    text = json.dumps(d)
+    assert "s3cret-pw" not in text
+    assert d["download"]["proxy"] == "http://user:***@proxy.example:3128" and d["argv"][-1] == d["download"]["proxy"]
+
+
+def test_a_host_name_that_resolves_link_local_is_refused_at_download(tmp_path, monkeypatch):
+    # No DNS here: the resolver answers for the one name as a cloud's would (metadata.google.internal is
+    # 169.254.169.254 on GCP); every other name goes to the real resolver. yt-dlp must never be reached.
+    import socket
+
+    real = socket.getaddrinfo
+
+    def resolver(host, *args, **kw):
+        if host == "metadata.google.internal":
+            return [(socket.AF_INET, socket.SOCK_STREAM, 6, "", ("169.254.169.254", 0))]
+        return real(host, *args, **kw)
+
+    monkeypatch.setattr(socket, "getaddrinfo", resolver)
+    monkeypatch.setattr("yt_dlp.YoutubeDL.extract_info", lambda *a, **k: pytest.fail("yt-dlp was called"))
+    m = write_manifest(tmp_path / "meta.csv", [{**ROW, "url": "http://metadata.google.internal/computeMetadata/v1/"}])
+    res = curate("all", m, "--root", tmp_path / "root", "--retries", "0")
+    assert res.exit_code == 1, res.output
+    videos, _ = tables(tmp_path / "root", "meta")
+    row = videos.to_pylist()[0]
+    assert row["status"] == "link_local"
+    assert "resolves to the link-local address 169.254.169.254" in row["error"]

@@ -170,6 +170,28 @@ def test_killed_driver_resumes_to_the_same_index(tmp_path, long_videos):
     assert not list(root.rglob(".tmp-*"))
 
 
+def test_the_ray_driver_alone_holds_the_run_lock(tmp_path, long_videos):
+    """While Ray workers extract frames the driver holds ``.lock`` (no worker has it open); a second run exits 2
+    naming the driver, and the lock is free as soon as the driver ends (the local Ray instance kept nothing)."""
+    root = tmp_path / "d"
+    base = ["all", long_videos, "--root", root, "--trim-s", "1", "--retries", "0"]
+    lock, frames = root / "k" / ".lock", root / "k" / "frames"
+    log = open(tmp_path / "driver.log", "w")  # a file, not a pipe: nobody reads while the second run runs
+    driver = subprocess.Popen([sys.executable, "-m", "curate", *map(str, base), *RAY], cwd=REPO,
+                              stdout=subprocess.DEVNULL, stderr=log)
+    log.close()
+    while driver.poll() is None and not list(frames.rglob("*.jpg")):
+        time.sleep(0.01)
+    assert driver.poll() is None, "the Ray run ended before the second one started"
+    assert holders(lock) == [driver.pid]
+    res = curate(*base)
+    assert res.exit_code == 2, res.output
+    errors = [line for line in res.output.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and errors[0].startswith(f"error: another kbr curate run (pid {driver.pid}, started ")
+    assert driver.wait(timeout=300) == 0, (tmp_path / "driver.log").read_text()[-3000:]
+    assert curate(*base).exit_code == 0  # free at once: nothing of the Ray instance inherited it
+    assert json.loads(lock.read_text())["pid"] == os.getpid()
+
 def test_ray_workers_share_one_download_budget(tmp_path, server, videos):
     """8 download tasks at once (0.25 CPU each on 2 CPUs), a budget of 2 starts per second."""
     names = {f"c{i}": ("v25.mp4", "v30.mp4")[i % 2] for i in range(5)}

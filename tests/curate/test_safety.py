@@ -18,8 +18,8 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from eval.synth.clips import read_code, render_video
-from tests.helpers import REPO, curate, tables, write_manifest
+from eval.synth.clips import Shot, read_code, render_tour, render_video
+from tests.helpers import REPO, curate, tables, url_rows, write_manifest
 
 QUICK = ["--keep", "10", "--every", "25", "--split-gap", "5"]
 FAST = ["--trim-s", "2", *QUICK]
@@ -101,6 +101,39 @@ def test_a_new_source_file_is_re_extracted_without_force(tmp_path, videos):
     for f in ft.to_pylist():  # every image now comes from the 30 FPS file
         assert read_code(np.asarray(Image.open(root / f["path"]))) == math.floor(f["frame"] / 10 * 30 + 1e-9)
 
+
+
+def test_cribstv_changed_shot_options_exit_2_and_delete_nothing(tmp_path):
+    tour, _ = render_tour(tmp_path / "tour.mp4", [Shot("pan", 60)] * 3, fps=30, seed=5)
+    manifest = write_manifest(tmp_path / "cribstv_opt.csv", [{"video_id": "t", "path": str(tour.path),
+                                                             "category": "indoor"}])
+    root, frames = tmp_path / "d", tmp_path / "d" / "cribstv_opt" / "frames"
+    assert curate("all", manifest, "--root", root).exit_code == 0
+    before, index = _images(frames), tables(root, "cribstv_opt")
+    shots = root / "cribstv_opt" / "scenes" / "t.json"
+    shots_before = shots.read_bytes()
+    assert before
+
+    for args, line in ((["--threshold", "5"], "error: --threshold: unset curated, 5 asked"),
+                       (["--shot-margin-s", "0.2"], "error: --shot-margin-s: 0.1 curated, 0.2 asked")):
+        res = curate("all", manifest, "--root", root, *args)
+        assert res.exit_code == 2, res.output
+        errors = _errors(res.output)
+        assert errors[0].startswith(f"error: 1 video under {root / 'cribstv_opt'} was curated with other frame")
+        assert line in errors and "--force" in errors[-1] and len(errors) == 3
+        assert "Traceback" not in res.output
+        assert shots.read_bytes() == shots_before  # refused before the shots stage too
+
+    # the way the not_detected hint leads: shots again with the new threshold, then frames with it
+    assert curate("shots", manifest, "--root", root, "--threshold", "5").exit_code in (0, 1)
+    res = curate("frames", manifest, "--root", root, "--threshold", "5")
+    assert res.exit_code == 2 and "error: --threshold: unset curated, 5 asked" in _errors(res.output)
+
+    assert _images(frames) == before  # not one curated image rewritten or deleted
+    assert curate("all", manifest, "--root", root).exit_code == 0  # the curated options reuse every image
+    assert _images(frames) == before
+    after = tables(root, "cribstv_opt")
+    assert after[0].equals(index[0]) and after[1].equals(index[1])
 
 # -- 2. reuse checks what it trusts ----------------------------------------------------------------------------
 
@@ -272,8 +305,9 @@ def disk_log(monkeypatch):
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name a descriptor")
 def test_commits_sync_the_file_then_rename_then_sync_the_folder(tmp_path, disk_log):
+    from curate.frames import PART as FRAME_PART_NAME
     from curate.index import FRAME_PART, write_table
-    from curate.util import atomic_write_json
+    from curate.util import atomic_write_json, commit, tmp_name
 
     def assert_durable(path: Path) -> None:
         (f, tmp), (r, dst), (d, folder) = disk_log
@@ -290,3 +324,51 @@ def test_commits_sync_the_file_then_rename_then_sync_the_folder(tmp_path, disk_l
     assert_durable(tmp_path / "index" / "frames.parquet")
     assert pq.read_table(tmp_path / "index" / "frames.parquet").schema.names == FRAME_PART.names
     assert isinstance(pq.read_table(tmp_path / "index" / "frames.parquet"), pa.Table)
+
+    # `commit`, which the frames stage uses for a finished _frames.parquet written by pyarrow itself
+    part = tmp_path / "frames" / "a" / FRAME_PART_NAME
+    part.parent.mkdir(parents=True)
+    pq.write_table(FRAME_PART.empty_table(), tmp_name(part))
+    disk_log.clear()
+    commit(tmp_name(part), part)
+    assert_durable(part)
+    assert pq.read_table(part).schema.names == FRAME_PART.names and not list(part.parent.glob(".tmp-*"))
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name a descriptor")
+def test_a_downloaded_video_is_synced_before_its_record_is_committed(tmp_path, server, disk_log):
+    manifest = write_manifest(tmp_path / "dl.csv", url_rows(server, {"a": "v25.mp4"}))
+    res = curate("download", manifest, "--root", tmp_path / "d", "--retries", "0")
+    assert res.exit_code == 0, res.output
+    videos = tmp_path / "d" / "dl" / "videos"
+    video, record = videos / "a.mp4", videos / "a.json"
+    assert video.stat().st_size == server.folder.joinpath("v25.mp4").stat().st_size
+    i = disk_log.index(("replace", str(video)))
+    (f, synced), (d, folder) = disk_log[i - 1], disk_log[i + 1]
+    assert (f, d) == ("fsync", "fsync") and folder == str(videos)
+    assert Path(synced) == videos / ".tmp-a" / video.name  # the finished download, in its work folder
+    assert i < disk_log.index(("replace", str(record)))  # then its record says it is there
+
+
+def test_stats_json_is_written_while_the_run_lock_is_held(tmp_path, videos, monkeypatch):
+    from curate import report
+    from curate.util import LockHeld, run_lock
+
+    data_dir = tmp_path / "d" / "st"
+    held: list[bool] = []
+    real = report.atomic_write_json
+
+    def write(path, obj):
+        try:
+            with run_lock(data_dir):  # a second taker, as another run would be
+                held.append(False)
+        except LockHeld:
+            held.append(True)
+        return real(path, obj)
+
+    monkeypatch.setattr(report, "atomic_write_json", write)
+    res = curate("all", write_manifest(tmp_path / "st.csv", _rows(videos, {"a": "v25"})), "--root", tmp_path / "d",
+                 *FAST)
+    assert res.exit_code == 0, res.output
+    assert held == [True]
+    assert json.loads((data_dir / "report" / "stats.json").read_text())["videos"]["ok"] == 1

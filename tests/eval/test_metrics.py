@@ -190,3 +190,85 @@ def test_cloud_distances_in_tree_order_are_every_point_in_pixel_order():
         near_a, _ = cloud_distances(a, b, stride, exact=False)
         close = da <= 0.2
         assert np.array_equal(near_a[close], da[close]) and np.isinf(near_a[~close]).all()
+
+
+def _scenes():
+    """(name, pred, target, mask, K): random and structured scenes, masked pixels and far outliers included."""
+    from eval.synth.planes import render_scene
+
+    rng = np.random.default_rng(21)
+    K = intrinsics(40, 40, 20, 15)
+    target = rng.uniform(2, 6, (30, 40))
+    mask = rng.random(target.shape) > 0.2
+    yield "random", target * (1 + 0.03 * rng.standard_normal(target.shape)), target, mask, K
+    yield "perfect", target.copy(), target, mask, K  # every bound is 0
+    yield "constant", np.full_like(target, 4.0), target, mask, K
+    _, depth, Ks = render_scene(2, (48, 80), seed=3)
+    for i, (t, Ki) in enumerate(zip(depth.astype(np.float64), Ks)):
+        v, u = np.indices(t.shape)
+        p = t * (1 + 0.1 * np.sin(u / 7.0 + i) * np.cos(v / 5.0))  # a smooth error field, as a network's
+        out = rng.random(t.shape) < 0.02  # flying pixels far away, in both clouds
+        p = np.where(out, rng.uniform(200, 500, t.shape), p)
+        t = np.where(rng.random(t.shape) < 0.02, rng.uniform(0.05, 0.2, t.shape), t)
+        m = (rng.random(t.shape) > 0.1) & (t < 25)  # holes and a max depth: both clouds lose those pixels
+        yield f"planes {i}", p, t, m, Ki
+
+
+def test_search_is_the_plain_exact_query_bit_for_bit():
+    from scipy.spatial import cKDTree
+
+    from eval.metrics import cloud_distances
+
+    for name, pred, target, mask, K in _scenes():
+        a, b = backproject(pred, K, mask), backproject(target, K, mask)
+        for stride in (1, 2, 3):
+            plain = cKDTree(b).query(a[::stride], k=1)[0], cKDTree(a).query(b[::stride], k=1)[0]
+            if name.startswith("planes"):  # the outliers: points far beyond the F-Score thresholds, both ways
+                assert (plain[0] > 50).any() and (plain[1] > 1).any()
+            fast = cloud_distances(a, b, stride)
+            assert all(np.array_equal(f, q) for f, q in zip(fast, plain)), (name, stride)
+            near = cloud_distances(a, b, stride, exact=False)
+            for n, q in zip(near, plain):
+                close = q < 0.2
+                assert np.array_equal(n[close], q[close]) and np.isinf(n[~close]).all(), (name, stride)
+
+
+def plain_cloud_distances(pts_pred, pts_target, stride=1, workers=-1, exact=True):
+    """The original search: per direction scipy's default tree on the other cloud, queries in pixel order."""
+    from scipy.spatial import cKDTree
+
+    bound = np.inf if exact else 0.2 * (1 + 1e-9)
+    return tuple(cKDTree(dst).query(src[::stride], k=1, workers=workers, distance_upper_bound=bound)[0]
+                 for src, dst in ((pts_pred, pts_target), (pts_target, pts_pred)))
+
+
+def test_pointcloud_metrics_are_the_plain_query_bit_for_bit(monkeypatch):
+    import eval.metrics as metrics_module
+
+    searches = {"plain": plain_cloud_distances, "tree order": metrics_module.cloud_distances}
+    for name, pred, target, mask, K in _scenes():
+        for protocol, stride, chamfer in (("kbr", 2, True), ("corrected", 1, True), ("kbr", 2, False)):
+            got = {}
+            for search, fn in searches.items():
+                monkeypatch.setattr(metrics_module, "cloud_distances", fn)
+                got[search] = pointcloud_metrics(pred, target, mask, K, stride=stride, chamfer=chamfer,
+                                                 protocol=protocol)
+            assert got["plain"] == got["tree order"], (name, protocol, chamfer)  # bit for bit
+
+
+def test_cloud_distances_on_any_thread_count():
+    from scipy.spatial import cKDTree
+
+    from eval.metrics import QUERY_CHUNK, cloud_distances, search_threads
+
+    rng = np.random.default_rng(9)
+    a, b = rng.uniform(0, 3, (3 * QUERY_CHUNK + 5, 3)), rng.uniform(0, 3, (2 * QUERY_CHUNK, 3))
+    plain = cKDTree(b).query(a[::2])[0], cKDTree(a).query(b[::2])[0]
+    for workers in (1, 2, 3, -1):
+        got = cloud_distances(a, b, 2, workers)
+        assert all(np.array_equal(g, w) for g, w in zip(got, plain)), workers
+    assert search_threads(3) == 3 and search_threads(-1) >= 1
+    with pytest.raises(ValueError, match="workers"):
+        cloud_distances(a, b, workers=0)
+    with pytest.raises(ValueError, match="empty"):
+        cloud_distances(a, b[:0], workers=2)

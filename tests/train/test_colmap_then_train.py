@@ -91,7 +91,7 @@ def child(mode: str, tmp: Path) -> dict:
     data = make_dataset(tmp / "data", "mini")
     cfg = tiny_cfg(**{"data.workers": 1})
     summary = fit(cfg, [data], tmp / "run", device="cpu", max_steps=STEPS, progress=False)
-    out["log"] = [{k: v for k, v in json.loads(line).items() if k not in ("time_s", "samples_per_s")}
+    out["log"] = [{k: v for k, v in json.loads(line).items() if k not in ("time_s", "samples_per_s", "data_wait")}
                   for line in (tmp / "run" / "log.jsonl").read_text().splitlines()]
     net = load_depth_net(tmp / "run" / "last.pt")
     h = hashlib.sha256()

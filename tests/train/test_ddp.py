@@ -1,5 +1,6 @@
 """Two gloo processes train the real nets under DDP (no ``find_unused_parameters``): every parameter gets a
-gradient at every step, the gradients are the same on both ranks and so are the weights after the step."""
+gradient at every step, the gradients are the same on both ranks and so are the weights after the step, also
+when a step accumulates two micro-batches."""
 
 from __future__ import annotations
 
@@ -41,7 +42,7 @@ def _worker(rank: int, world: int, port: int, decoder: str, out: str) -> None:
     dist.init_process_group("gloo", rank=rank, world_size=world, timeout=timedelta(seconds=300))
     try:
         name, sets = CONFIGS[decoder]
-        cfg = load_config(name, sets)
+        cfg = load_config(name, [*sets, "optim.accumulate=2"])
         torch.manual_seed(rank)  # different initial weights: DDP must broadcast rank 0's
         dev = torch.device("cpu")
         run = build_run(cfg, dev, 2, 1)
@@ -51,9 +52,10 @@ def _worker(rank: int, world: int, port: int, decoder: str, out: str) -> None:
         g = torch.Generator().manual_seed(100 + rank)  # each rank its own batch
         h, w = SIZES[decoder]
         steps = []
-        for _ in range(2):  # the reported crash came at the second forward pass
-            imgs = torch.rand(1, 3, 3, h, w, generator=g)
-            loss, _ = train_step(run, {"imgs": imgs, "aug": imgs, "K": None})
+        for n_micro in (1, 2):  # the reported crash came at the second forward pass; the second step
+            # accumulates two micro-batches (no all-reduce on the first: DDP's no_sync)
+            micro = [torch.rand(1, 3, 3, h, w, generator=g) for _ in range(n_micro)]
+            loss, _ = train_step(run, [{"imgs": x, "aug": x, "K": None} for x in micro])
             params = dict(run.model.named_parameters())
             missing = [n for n, p in params.items() if p.requires_grad and p.grad is None]
             grads = torch.stack([p.grad.double().sum() for p in params.values() if p.grad is not None])

@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from typer.testing import CliRunner
 
 from curate.cli import app as curate_app
-from eval.align import fit_lsqr
+from eval.align import DegenerateAlignment, fit_lsqr
 from eval.metrics import depth_metrics
 from eval.predict import predict
 from eval.synth import corridor, slow_room
@@ -47,7 +47,12 @@ SCENES = {"corridor": (corridor, 300), "slow_room": (slow_room, 600)}
 
 
 def abs_rel_lsqr(pred_disp: np.ndarray, depth: np.ndarray) -> float:
-    a, b = fit_lsqr(pred_disp.ravel(), 1 / depth.ravel())
+    """lsqr-aligned AbsRel; a frame whose prediction is anti-correlated with the truth scores as the best
+    constant (scale 0, what a fit held to a non-negative scale gives) instead of ending the check."""
+    try:
+        a, b = fit_lsqr(pred_disp.ravel(), 1 / depth.ravel())
+    except DegenerateAlignment:
+        return abs_rel_constant(depth)
     return depth_metrics(1 / np.clip(a * pred_disp + b, 1e-3, None), depth)["abs_rel"]
 
 

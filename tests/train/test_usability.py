@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 
 from tests.helpers import make_dataset, tiny_cfg
 from train.config import load_config, save_config
-from train.trainer import RunLog, fit
+from train.runlog import RunLog
+from train.trainer import fit
 
 TINY = ["--device", "cpu", "--no-progress"]
 

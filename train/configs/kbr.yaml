@@ -23,6 +23,7 @@ aug:
   araug_ref: [384, 640]     # aspect_ratio_ref_shape (cfg/kbr/default.yaml): crops get <= araug_eps x its pixels
   araug_eps: 0.8
   araug_skip: ref           # uncropped batches: ref (authors: 720x1280 -> 352x640) or size (data.size/sizes)
+  photometric_on: auto      # jitter/RandAugment/CutOut: per batch on the GPU (auto on CUDA), or "loader" (workers)
 model:
   depth: {encoder: convnext_base, decoder: dispnet, pretrained: true, min_depth: 0.1, max_depth: 100.0}
   pose: {encoder: convnext_tiny, pretrained: true, learn_K: true, fwd_pose: false, pose_scale: 0.01, head: conv}
@@ -44,8 +45,13 @@ optim:
   drop_epoch: 40            # lr x drop_gamma from this share of training on
   drop_gamma: 0.1
   grad_clip: null
+  accumulate: 2             # Lightning accumulate_grad_batches 2: effective batch 8 (cfg/kbr/default.yaml)
 train:
   max_steps: null
   amp: none                 # fp32 as the authors ("16 is causing NaNs"); on CUDA bf16 or fp16 are options
   log_every: 20
   ckpt_every: 1000
+  tensorboard: true         # RUN/tb: scalars every log_every steps, an image panel every tb_images_every
+  tb_images_every: 500
+  matmul: high              # TF32 matmuls on CUDA, as the authors' trainer (matmul: 'high'); highest: true fp32
+  cudnn_benchmark: true     # the authors' benchmark: True

@@ -18,9 +18,11 @@ optim:
   lr: 3.0e-4                # 1e-3 learned the corridor less (issue 16, README "tiny")
   warmup_steps: 20
   warmup_epochs: 0          # a step warm-up, not kbr's epoch one
+  accumulate: 1             # one batch per step: --max-steps N is N batches (kbr accumulates 2)
   no_decay_norm_bias: false
   epochs: 6
   drop_epoch: 4
 train:
   log_every: 10
   ckpt_every: 100
+  tb_images_every: 100

@@ -1,0 +1,41 @@
+"""`CurateConfig` holds a config built from Python to the rules the CLI applies (issue 11: the config
+validates itself): each bad value raises one `ConfigError` line naming the option."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+
+from curate.config import ConfigError, CurateConfig
+from curate.intrinsics.plan import IntrinsicsParams
+from curate.shots.detect import DetectParams, Thresholds
+
+
+def test_defaults_are_valid(tmp_path):
+    cfg = CurateConfig(root=tmp_path)
+    assert replace(cfg, jobs=4, val_frac=1.0, split_gap=0, jpeg_quality=100).jobs == 4
+
+
+@pytest.mark.parametrize("over, option", [
+    ({"jobs": 0}, "--jobs"), ({"keep": 0}, "--keep"), ({"val_frac": 5.0}, "--val-frac"),
+    ({"val_frac": -0.1}, "--val-frac"), ({"split_gap": -3}, "--split-gap"), ({"jpeg_quality": 500}, "--jpeg-quality"),
+    ({"shot_train_frac": -1.0}, "--shot-train-frac"), ({"worker_retries": -1}, "--worker-retries"),
+    ({"thresholds": Thresholds(min_shot_s=math.inf)}, "--min-shot-s"),
+    ({"thresholds": Thresholds(zoom_ratio=1.5)}, "--zoom-ratio"),
+    ({"detect": DetectParams(detect_width=8)}, "--detect-width"),
+    ({"detect": DetectParams(threshold=math.nan)}, "--threshold"),
+    ({"intrinsics": IntrinsicsParams(n_frames=3)}, "--colmap-frames"),
+    ({"trim_start_s": -1.0}, "--trim-start-s"), ({"keep": 300}, "--keep"),
+])
+def test_out_of_range_is_one_line_naming_the_option(tmp_path, over, option):
+    with pytest.raises(ConfigError) as e:
+        CurateConfig(root=tmp_path, **over)
+    msg = str(e.value)
+    assert msg.startswith(option + " ") and "\n" not in msg, msg
+
+
+def test_a_string_where_a_number_belongs(tmp_path):
+    with pytest.raises(ConfigError, match=r"^--jobs '2': must be a finite number$"):
+        CurateConfig(root=tmp_path, jobs="2")
