@@ -2,11 +2,10 @@
 self-supervised only (its default augmentations on), and compare the least-squares-aligned AbsRel on held-out
 (val) frames with the best constant-depth prediction.
 
-Two scenes (issue 16): the corridor (walls 1.6 m away, colour-block textures) and the slow room (a SlowTV-like
-camera drifting 4-6 cm and 0.4 degrees per frame through a noise-textured 6 x 2.7 x 11 m room). The suite runs
-the corridor, in a fresh process as a user's run is (a few minutes on 2 cores). `tiny` does not learn the slow
-room yet (issue 16 is open for it): ``python -m tests.train.test_learning DIR slow_room`` runs that check and
-prints its numbers.
+Two scenes (issue 16), both in the suite, each in a fresh process as a user's run is (a few minutes each on 2
+cores): the corridor (walls 1.6 m away, colour-block textures) and the slow room (a SlowTV-like camera drifting
+4-6 cm and 0.4 degrees per frame through a noise-textured 6 x 2.7 x 11 m room).
+``python -m tests.train.test_learning DIR SCENE [SEED]`` runs one check and prints its numbers as JSON.
 """
 
 from __future__ import annotations
@@ -37,11 +36,13 @@ from train.trainer import fit
 
 REPO = Path(__file__).resolve().parents[2]
 STEPS = 300
-# Trained AbsRel at most this share of the best constant depth's. Issue 16 asks for 0.7; `tiny` reaches 0.635 with
-# seed 0 but 0.852 with seed 1 (the learned fx/W runs off to ~0.3 against 0.6), so the suite holds it to 0.9, which
-# a collapsed or barely trained net (0.93 to 1.0) does not pass, and also asks for a spread of learned structure.
-RATIO = 0.9
-MIN_SPREAD = 0.1  # std / mean of the held-out disparities: 0 to 0.004 collapsed, 0.4 to 0.5 learned
+# Trained AbsRel at most RATIO x the best constant depth's, and a held-out disparity spread (std / mean) of at least
+# MIN_SPREAD: a collapsed net has 0 to 0.008. Issue 16 asks for 0.7 on both scenes; `tiny` over seeds 0 / 1 / 2
+# (README, "tiny"; OMP_NUM_THREADS=1): corridor 0.700 / 0.728 / 0.621, slow room 0.774 / 0.705 / 0.729. The suite
+# (seed 0) holds each scene to a bound above that spread, which a collapsed or barely trained net (0.93 to 1.0)
+# does not pass.
+RATIO = {"corridor": 0.8, "slow_room": 0.85}
+MIN_SPREAD = {"corridor": 0.1, "slow_room": 0.03}
 OVERRIDES = ["data.workers=1", "train.ckpt_every=1000"]
 SCENES = {"corridor": (corridor, 300), "slow_room": (slow_room, 600)}
 
@@ -73,7 +74,7 @@ def learned_focal(ckpt: Path, paths: list[Path], size: tuple[int, int]) -> float
     return float(K[:, 0, 0].mean() / size[1])
 
 
-def learning_check(tmp_path: Path, scene_name: str) -> dict:
+def learning_check(tmp_path: Path, scene_name: str, seed: int = 0) -> dict:
     """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true."""
     module, n_frames = SCENES[scene_name]
     manifest, scene = module.write_fixture(tmp_path / "videos", n_frames=n_frames)
@@ -81,8 +82,8 @@ def learning_check(tmp_path: Path, scene_name: str) -> dict:
                                         "--keep", "50", "--every", "50", "--split-gap", "5"])
     assert r.exit_code == 0, r.output
     data = next(p for p in (tmp_path / "data").iterdir() if (p / "index" / "frames.parquet").exists())
-    torch.manual_seed(0)
-    cfg = load_config("tiny", OVERRIDES)
+    torch.manual_seed(seed)
+    cfg = load_config("tiny", OVERRIDES + [f"seed={seed}"])
     summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=STEPS, progress=False)
 
     rows = [x for x in pq.read_table(data / "index" / "frames.parquet").to_pylist() if x["split"] == "val"]
@@ -104,13 +105,14 @@ def learning_check(tmp_path: Path, scene_name: str) -> dict:
         verdict = demo_run(tmp_path / "demo", data, tmp_path / "run")
         verdict = {"beats_constant": verdict["beats_constant"], "trained": verdict["trained"],
                    "constant": verdict["constant"]}
-    return {"demo": verdict, "scene": scene_name, "trained": trained, "constant": constant, "n_val": len(rows),
-            "skipped": summary["skipped"], "seconds": summary["seconds"], "warnings": summary["warnings"],
+    return {"demo": verdict, "scene": scene_name, "seed": seed, "trained": trained, "constant": constant,
+            "n_val": len(rows), "skipped": summary["skipped"], "seconds": summary["seconds"],
+            "warnings": summary["warnings"],
             "fx_w": learned_focal(tmp_path / "run" / "last.pt", paths, size),
             "fx_w_true": float(K[0, 0] / scene.size[0]), "spread": spread}
 
 
-@pytest.mark.parametrize("scene", ["corridor"])
+@pytest.mark.parametrize("scene", ["corridor", "slow_room"])
 def test_tiny_learns_depth(tmp_path, scene):
     # A fresh process, as a user's run is: state left by other tests in this process (thread pools, native
     # libraries such as COLMAP's) must not decide whether training converges.
@@ -122,10 +124,11 @@ def test_tiny_learns_depth(tmp_path, scene):
           f"{res['constant']:.2f} ({res['trained'] / res['constant']:.2f}x) after {STEPS} steps in "
           f"{res['seconds']:.0f} s; fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}")
     assert res["skipped"] == 0 and res["n_val"] >= 10
-    assert res["spread"] >= MIN_SPREAD, res
-    assert res["trained"] <= RATIO * res["constant"], res
-    assert res["demo"]["beats_constant"], res["demo"]  # `make demo` shows this model in green
+    assert res["spread"] >= MIN_SPREAD[scene], res
+    assert res["trained"] <= RATIO[scene] * res["constant"], res
+    if res["demo"] is not None:
+        assert res["demo"]["beats_constant"], res["demo"]  # `make demo` shows this model in green
 
 
 if __name__ == "__main__":
-    print(json.dumps(learning_check(Path(sys.argv[1]), sys.argv[2])))
+    print(json.dumps(learning_check(Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0)))

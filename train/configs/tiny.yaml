@@ -9,8 +9,8 @@ data:
 aug:
   araug: 0.0                # no AR-Aug: in 300 CPU steps it only slows learning (issue 16; kbr keeps it)
   araug_ref: null           # with aug.araug > 0, the AR-Aug reference is each dataset's network size
-  randaug: 0.3              # flips, colour jitter, RandAugment and CutOut stay on (kbr has no RandAugment / CutOut)
-  cutout: 0.3
+  randaug: 0.0              # kbr's augmentations: flips and colour jitter, no RandAugment / CutOut (issue 16,
+  cutout: 0.0               # README "tiny": over three seeds they learned both rendered scenes more evenly)
 model:
   depth: {encoder: resnet10t, pretrained: false}
   pose: {encoder: resnet10t, pretrained: false, head: linear}   # not the authors' conv heads: issue 16
