@@ -194,20 +194,25 @@ def changed_options(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable
     """
     diffs: dict[str, tuple[set[str], set[str], set[str]]] = {}  # flag -> (old values, new values, videos)
     videos: list[str] = []
+    redetect = False  # an affected video needs its shots detected again, which this run does not do
     for p in plans(rows, cfg):
         done = read_json(cfg.data_dir / "frames" / p.row.video_id / DONE)
         if not isinstance(done, dict) or done.get("status") != OK or not done.get("n_frames"):
             continue  # nothing curated to lose
         if p.params is not None and done.get("key") == p.params.key():
             continue  # reused as it is
-        if p.params is None and not {"download", "shots"} & set(stages):
+        blind = p.params is None and not {"download", "shots"} & set(stages)
+        if blind and p.status != "not_detected":
             continue  # this run does not extract it
+        # (not_detected under a run without the shots stage: other shot options would take the video out of
+        # the index until its shots are detected again, so they stop the run like any other option)
         old = done.get("options") or params_options(done.get("params") or {})
         new = cfg.frame_options(p.row)
         differ = [k for k in new if k in old and str(old[k]) != new[k]]
         if not differ:
             continue
         videos.append(p.row.video_id)
+        redetect = redetect or blind
         for k in differ:
             own = k in ("trim_start_s", "trim_end_s") and getattr(p.row, k) is not None
             flag = f"the manifest's {k} column" if own else OPTION_FLAGS.get(k, k)
@@ -228,7 +233,8 @@ def changed_options(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable
         which = "" if len(vids) == n else f" ({len(vids)} of the {n} videos)"
         lines.append(f"{flag}: {', '.join(sorted(map(_shown, olds)))} curated, "
                      f"{', '.join(sorted(map(_shown, news)))} asked{which}")
-    lines.append("nothing was changed: rerun with the curated values, or with --force to re-extract the affected "
+    force = "`kbr curate all` (it detects the shots again) with --force" if redetect else "--force"
+    lines.append(f"nothing was changed: rerun with the curated values, or with {force} to re-extract the affected "
                  "videos, or use another --root")
     return lines
 

@@ -124,6 +124,16 @@ def test_cribstv_changed_shot_options_exit_2_and_delete_nothing(tmp_path):
         assert "Traceback" not in res.output
         assert shots.read_bytes() == shots_before  # refused before the shots stage too
 
+    # `frames` alone with other shot options (its shots would need detecting again) stops the same way, before
+    # the index loses the video
+    res = curate("frames", manifest, "--root", root, "--threshold", "5")
+    assert res.exit_code == 2, res.output
+    errors = _errors(res.output)
+    assert "error: --threshold: unset curated, 5 asked" in errors and "`kbr curate all`" in errors[-1]
+    assert "Traceback" not in res.output
+    now = tables(root, "cribstv_opt")
+    assert now[0].equals(index[0]) and now[1].equals(index[1])
+
     # the way the not_detected hint leads: shots again with the new threshold, then frames with it
     assert curate("shots", manifest, "--root", root, "--threshold", "5").exit_code in (0, 1)
     res = curate("frames", manifest, "--root", root, "--threshold", "5")
