@@ -60,9 +60,7 @@ def data_wait(cfg: dict, data: Path, bs: int, workers: int, dev, model, opt, ste
     from train.augment import apply_batch
     from train.trainer import aug_config, build_datasets, build_loader
 
-    sets = build_datasets(cfg, [data])
-    for ds in sets:
-        ds.defer_photometric = True
+    sets = build_datasets(cfg, [data], defer_photometric=True)
     loader = build_loader(sets, [bs * (steps + 1)], bs, workers, aug_config(cfg))
     it = iter(loader)
     wait = total = 0.0
@@ -121,9 +119,7 @@ def main() -> None:
 
     def loader_rate(draft: bool, defer: bool) -> tuple[float, dict]:
         d["jpeg_draft"] = draft
-        sets = build_datasets(cfg, [data])
-        for ds in sets:
-            ds.defer_photometric = defer
+        sets = build_datasets(cfg, [data], defer_photometric=defer)
         loader = build_loader(sets, [d["n_per_epoch"]["default"]], bs, workers, aug_config(cfg))
         it = iter(loader)
         first = next(it)  # worker start-up is not throughput

@@ -138,6 +138,8 @@ class SupportDataset(torch.utils.data.Dataset):
         fixed_supp: always k = 1 (the fixed-support ablation).
         require_K: fail unless every usable frame has intrinsics in the index.
         max_retries: draws of another item when a support is missing, before a guaranteed k = 1 fallback.
+        defer_photometric: samples carry ``aug_plan`` (the photometric draws) instead of ``aug``, and uint8
+            ``imgs``; the trainer applies the plans per batch on its device (``train.augment.apply_batch``).
 
     Raises:
         DataError: no index, an empty index, no train frame at all (for ``split="train"``), or no target with
@@ -145,9 +147,10 @@ class SupportDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, spec: DatasetSpec, split: str = "train", aug: AugConfig | None = None,
-                 fixed_supp: bool = False, require_K: bool = False, max_retries: int = 10):
+                 fixed_supp: bool = False, require_K: bool = False, max_retries: int = 10,
+                 defer_photometric: bool = False):
         self.spec, self.split = spec, split
-        self.defer_photometric = False  # True: samples carry ``aug_plan`` instead of ``aug`` (the trainer sets it)
+        self.defer_photometric = defer_photometric
         self.aug = aug if aug is not None else AugConfig()
         self.fixed_supp, self.max_retries = fixed_supp, max_retries
         index = Path(spec.path) / "index" / "frames.parquet"
@@ -257,19 +260,15 @@ class SupportDataset(torch.utils.data.Dataset):
             K = flip_intrinsics(K, out_hw[1])
             augs.append("flip")
         if self.defer_photometric:  # the same draws; applied per batch on the device (train.augment.apply_batch)
-            photo, aug = photometric_plan(self.aug, rng, out_hw, log=augs), None
+            views = {"aug_plan": photometric_plan(self.aug, rng, out_hw, log=augs)}
         else:
-            aug = photometric(imgs, self.aug, rng, log=augs)
+            views = {"aug": photometric(imgs, self.aug, rng, log=augs)}
         meta = {"video_id": str(self.cols["video_id"][row]), "frame": int(self.cols["frame"][row]),
                 "src_hw": list(self.stored_hw(row)), "box": [float(v) for v in boxes[0]],
                 "crop_hw": [int(boxes[0][2]), int(boxes[0][3])], "out_hw": list(out_hw), "ratio": plan.label,
                 "augs": augs}
-        out = {"imgs": imgs, "aug": aug, "K": K, "has_K": bool(self.has_K[row]), "k": k, "retries": retries,
-               "row": row, "seed": int(seed), "meta": meta}
-        if aug is None:
-            del out["aug"]
-            out["aug_plan"] = photo
-        return out
+        return {"imgs": imgs, **views, "K": K, "has_K": bool(self.has_K[row]), "k": k, "retries": retries,
+                "row": row, "seed": int(seed), "meta": meta}
 
     def spread(self, n: int, seed: int = 0) -> np.ndarray:
         """``n`` target indices spread over every video (all when ``n >= len(self)``), sorted.

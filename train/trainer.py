@@ -81,15 +81,19 @@ def dataset_specs(cfg: dict, data: Sequence[str | Path]) -> list[DatasetSpec]:
     return specs
 
 
-def build_datasets(cfg: dict, data: Sequence[str | Path], split: str = "train") -> list[SupportDataset]:
-    """One :class:`SupportDataset` per ``--data`` path (val: k = 1, no augmentation; absent splits dropped)."""
+def build_datasets(cfg: dict, data: Sequence[str | Path], split: str = "train",
+                   defer_photometric: bool = False) -> list[SupportDataset]:
+    """One :class:`SupportDataset` per ``--data`` path (val: k = 1, no augmentation; absent splits dropped).
+
+    ``defer_photometric`` (train only): the samples carry their photometric draws for the training device.
+    """
     d = DataConfig.from_dict(cfg["data"])
     learn_K = ModelConfig.from_dict(cfg["model"]).pose.learn_K
     out = []
     for spec in dataset_specs(cfg, data):
         if split == "train":
             out.append(SupportDataset(spec, "train", aug_config(cfg), fixed_supp=d.fixed_supp, require_K=not learn_K,
-                                      max_retries=d.max_retries))
+                                      max_retries=d.max_retries, defer_photometric=defer_photometric))
         else:
             try:
                 out.append(SupportDataset(spec, split, AugConfig.off(), fixed_supp=True, require_K=not learn_K))
@@ -393,18 +397,16 @@ def train_step(run: Run, batches: dict | Sequence[dict]) -> tuple[float, dict]:
     """
     batches = [batches] if isinstance(batches, dict) else list(batches)
     run.optimizer.zero_grad(set_to_none=True)
-    losses, stats_all, finite = [], [], True
+    losses, stats_all = [], []
     for i, batch in enumerate(batches):
         last = i == len(batches) - 1
         sync = contextlib.nullcontext() if last or not hasattr(run.ddp, "no_sync") else run.ddp.no_sync()
         with sync:
             loss, stats = run.ddp(batch)
-            ok = all_reduce_min(torch.isfinite(loss.detach()).float()).item() >= 1
-            finite = finite and ok
-            if finite:
-                run.scaler.scale(loss / run.optim.accumulate).backward()
+            run.scaler.scale(loss / run.optim.accumulate).backward()  # a bad step's gradients are never used
         losses.append(loss.detach().float())
         stats_all.append(stats)
+    finite = all_reduce_min(torch.isfinite(torch.stack(losses)).all().float()).item() >= 1  # one sync per step
     if not finite:
         run.state["skipped"] += 1
     else:
@@ -506,11 +508,10 @@ def fit(cfg: dict, data: Sequence[str | Path], out: str | Path, device: str = "a
     seed_everything(seed)
     is_main = rank == 0
 
-    train_sets = build_datasets(cfg, data, "train")
     ac = aug_config(cfg)
+    # photometric augmentation per batch on the device: loader workers then only decode and crop
     defer = ac.photometric_on == "device" or (ac.photometric_on == "auto" and dev.type == "cuda")
-    for s in train_sets:  # photometric augmentation per batch on the device: loader workers only decode and crop
-        s.defer_photometric = defer
+    train_sets = build_datasets(cfg, data, "train", defer_photometric=defer)
     val_sets = build_datasets(cfg, data, "val") if is_main else []
     n_per = [s.spec.n_per_epoch for s in train_sets]
     loader = build_loader(train_sets, n_per, dc.batch_size, dc.workers, ac, seed, rank, world,

@@ -21,8 +21,7 @@ AUG = AugConfig(jitter=1.0, randaug=1.0, cutout=1.0, araug=0.7, araug_ref=(48, 6
 
 def _pair(mini):
     spec = DatasetSpec(mini, size=(48, 64))
-    loader_side, device_side = SupportDataset(spec, aug=AUG), SupportDataset(spec, aug=AUG)
-    device_side.defer_photometric = True
+    loader_side, device_side = SupportDataset(spec, aug=AUG), SupportDataset(spec, aug=AUG, defer_photometric=True)
     return loader_side, device_side
 
 
