@@ -2,7 +2,7 @@
 
 A sample is a pure function of its key ``(dataset, target, seed, batch_seed)``: the support gap ``k``, retries,
 flips and photometric parameters come from ``numpy.random.default_rng(seed)``; the batch's AR-Aug geometry
-(``train.augment.ar_plan``: one ratio, crop and output size for every sample of a batch) from ``batch_seed``,
+(``train.araug.ar_plan``: one ratio, crop and output size for every sample of a batch) from ``batch_seed``,
 which the batch sampler gives every key of a batch. The sampler draws the keys per epoch from ``(seed, epoch)``,
 so a run resumed mid-epoch sees exactly the batches it would have seen.
 
@@ -25,7 +25,8 @@ import pyarrow.parquet as pq
 import torch
 from PIL import Image
 
-from train.augment import ARPlan, AugConfig, ar_plan, box_intrinsics, photometric, photometric_plan, plan_box
+from train.araug import ARPlan, ar_plan, box_intrinsics, plan_box
+from train.augment import AugConfig, photometric, photometric_plan
 from train.geometry import flip_intrinsics, scale_intrinsics
 
 # KBR's support-gap ranges: handheld video U{1..5}, CribsTV U{1..3}, driving k = 1.
@@ -83,7 +84,7 @@ def load_image(path: Path, size: tuple[int, int], box: tuple[float, float, float
     """Decode an image, crop ``box`` out of it and resize the crop to ``size`` (h, w), in one antialiased resample.
 
     Pixel (u, v) of the result shows stored point ``((u + 0.5) * w / size_w + x0 - 0.5, ...)``: exactly what
-    ``train.augment.box_intrinsics`` does to K. With ``draft``, a JPEG is decoded at the smallest DCT scale
+    ``train.araug.box_intrinsics`` does to K. With ``draft``, a JPEG is decoded at the smallest DCT scale
     (1/2, 1/4, 1/8) that still leaves the crop at least ``size``; the box is mapped onto the reduced image, so
     the geometry is unchanged.
 

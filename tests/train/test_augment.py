@@ -4,23 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from train.augment import (
-    AR_RATIOS,
-    FILL_MODES,
-    RANDAUG_OPS,
-    AugConfig,
-    ar_label,
-    ar_plan,
-    box_intrinsics,
-    color_jitter,
-    crop_resize,
-    cutout,
-    fit_pixels,
-    photometric,
-    plan_box,
-    randaug_op,
-    sample_crop,
-)
+from train.araug import AR_RATIOS, ar_label, ar_plan, box_intrinsics, crop_resize, fit_pixels, plan_box, sample_crop
+from train.augment import FILL_MODES, RANDAUG_OPS, AugConfig, color_jitter, cutout, photometric, randaug_op
 
 KBR_AR = AugConfig(araug=1.0, araug_ref=(384, 640))  # the kbr config's AR-Aug, always cropping
 

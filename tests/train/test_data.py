@@ -8,7 +8,8 @@ import torch
 from PIL import Image
 
 from tests.helpers import make_dataset, tiny_cfg
-from train.augment import AugConfig, fit_pixels
+from train.araug import fit_pixels
+from train.augment import AugConfig
 from train.config import load_config
 from train.data import (
     DataError,

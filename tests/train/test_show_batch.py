@@ -5,7 +5,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from tests.helpers import make_dataset
-from train.augment import box_intrinsics
+from train.araug import box_intrinsics
 from train.cli import app
 from train.geometry import flip_intrinsics
 
