@@ -5,7 +5,8 @@ self-supervised only (its default augmentations on), and compare the least-squar
 Two scenes (issue 16), both in the suite, each in a fresh process as a user's run is (a few minutes each on 2
 cores): the corridor (walls 1.6 m away, colour-block textures) and the slow room (a SlowTV-like camera drifting
 4-6 cm and 0.4 degrees per frame through a noise-textured 6 x 2.7 x 11 m room).
-``python -m tests.train.test_learning DIR SCENE [SEED]`` runs one check and prints its numbers as JSON.
+``python -m tests.train.test_learning DIR SCENE [SEED] [--true-pose]`` runs one check and prints its numbers as
+JSON; ``--true-pose`` trains with the scene's true poses and K instead of the pose net's (issue 16's diagnostic).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +33,7 @@ from train.checkpoints import load_checkpoint
 from train.config import load_config
 from train.data import load_image
 from train.export import load_depth_net
+from train.geometry import scale_intrinsics
 from train.models import build_pose_net
 from train.trainer import fit
 
@@ -74,8 +77,84 @@ def learned_focal(ckpt: Path, paths: list[Path], size: tuple[int, int]) -> float
     return float(K[:, 0, 0].mean() / size[1])
 
 
-def learning_check(tmp_path: Path, scene_name: str, seed: int = 0) -> dict:
-    """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true."""
+@torch.no_grad()
+def pose_direction(ckpt: Path, rows: list[dict], root: Path, scene, size: tuple[int, int], gap: int = 3,
+                   every: int = 20) -> float:
+    """Mean cosine between the learned and the true translation direction over pairs (frame f, f + gap), f every
+    ``every`` frames of the whole clip (the val frames alone see one stretch of the path, one direction).
+
+    The true motion of view a into view b is ``R_b^T (c_a - c_b)`` (``scene.pose`` is camera-to-world); 1 is a
+    pose net that reads the direction of the motion, about 0 one that does not (issue 16).
+    """
+    ck = load_checkpoint(ckpt)
+    net = build_pose_net({**ck["config"]["model"]["pose"], "pretrained": False})
+    net.load_state_dict(ck["model"]["pose"])
+    net.eval()
+    by_frame = {x["frame"]: root / x["path"] for x in rows}
+    pairs = [(f, f + gap) for f in sorted(by_frame)[::every] if f + gap in by_frame]
+    a = torch.stack([load_image(by_frame[f], size)[0] for f, _ in pairs])
+    b = torch.stack([load_image(by_frame[g], size)[0] for _, g in pairs])
+    T, _ = net(a, b)
+    cos = []
+    for (f, g), t in zip(pairs, T[:, :3, 3].double().numpy()):
+        (_, ca), (Rb, cb) = scene.pose(f), scene.pose(g)
+        true = Rb.T @ (ca - cb)
+        cos.append(float(t @ true / (np.linalg.norm(t) * np.linalg.norm(true) + 1e-12)))
+    return float(np.mean(cos))
+
+
+# The true-pose diagnostic's translation units: metres times this puts the scene's typical depth (5 m in the
+# room, 2 m in the corridor) near the depth an untrained net predicts (0.2 at sigmoid 0.5).
+TRUE_POSE_SCALE = {"corridor": 0.1, "slow_room": 0.04}
+
+
+@contextmanager
+def true_pose_loss(scene, scale: float):
+    """Train with the scene's true poses and K in the loss instead of the pose net's (a diagnostic, issue 16).
+
+    Every training batch's sample carries its target frame, its gap k and whether it was flipped, so the loss
+    gets ``T = [R_s^T R_t | R_s^T (c_t - c_s) * scale]`` for the supports t - k and t + k (a flipped sample gets
+    the mirrored pose) and the scene's K at the network size. Validation batches (no frames) use the pose net.
+    """
+    from train import objective
+
+    plain = objective.KBRModel.forward
+
+    def pose(t: int, s: int, flip: bool) -> np.ndarray:
+        (Rt, ct), (Rs, cs) = scene.pose(t), scene.pose(s)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Rs.T @ Rt, Rs.T @ (ct - cs) * scale
+        mirror = np.diag([-1.0, 1.0, 1.0, 1.0])
+        return mirror @ T @ mirror if flip else T
+
+    def forward(self, batch):
+        if "meta" not in batch:
+            return plain(self, batch)
+        B, _, _, H, W = batch["imgs"].shape
+        poses = iter([torch.tensor(np.stack([pose(m["frame"], m["frame"] + sign * int(k), "flip" in m["augs"])
+                                             for m, k in zip(batch["meta"], batch["k"])]), dtype=torch.float32)
+                      for sign in (-1, 1)])
+        K = scale_intrinsics(torch.tensor(scene.K, dtype=torch.float32), W / scene.size[0], H / scene.size[1])
+        m, lc = self.model_cfg, self.loss_cfg
+        loss, stats = objective.compute_loss(
+            self.depth, lambda a, b: (next(poses), None), batch["imgs"], batch["aug"], K.expand(B, 3, 3),
+            learn_K=False, ssim_alpha=lc.ssim_alpha, smooth_weight=lc.smooth_weight, automask=lc.automask,
+            min_reproj=lc.min_reproj, min_depth=m.depth.min_depth, max_depth=m.depth.max_depth, capture=self.capture)
+        return loss + 0 * sum(p.sum() for p in self.pose.parameters()), stats
+
+    objective.KBRModel.forward = forward
+    try:
+        yield
+    finally:
+        objective.KBRModel.forward = plain
+
+
+def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, true_pose: bool = False) -> dict:
+    """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true.
+
+    ``true_pose``: train with the true poses and K (:func:`true_pose_loss`): what the depth net and the loss reach
+    when the pose is right.
+    """
     module, n_frames = SCENES[scene_name]
     manifest, scene = module.write_fixture(tmp_path / "videos", n_frames=n_frames)
     r = CliRunner().invoke(curate_app, ["all", str(manifest), "--root", str(tmp_path / "data"), "--trim-s", "0",
@@ -84,7 +163,8 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0) -> dict:
     data = next(p for p in (tmp_path / "data").iterdir() if (p / "index" / "frames.parquet").exists())
     torch.manual_seed(seed)
     cfg = load_config("tiny", OVERRIDES + [f"seed={seed}"])
-    summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=STEPS, progress=False)
+    with true_pose_loss(scene, TRUE_POSE_SCALE[scene_name]) if true_pose else nullcontext():
+        summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=STEPS, progress=False)
 
     rows = [x for x in pq.read_table(data / "index" / "frames.parquet").to_pylist() if x["split"] == "val"]
     assert len(rows) >= 10
@@ -109,7 +189,10 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0) -> dict:
             "n_val": len(rows), "skipped": summary["skipped"], "seconds": summary["seconds"],
             "warnings": summary["warnings"],
             "fx_w": learned_focal(tmp_path / "run" / "last.pt", paths, size),
-            "fx_w_true": float(K[0, 0] / scene.size[0]), "spread": spread}
+            "fx_w_true": float(K[0, 0] / scene.size[0]), "spread": spread,
+            "pose_cos": None if true_pose else pose_direction(  # with the true pose the pose net never trained
+                tmp_path / "run" / "last.pt", pq.read_table(data / "index" / "frames.parquet").to_pylist(),
+                tmp_path / "data", scene, size)}
 
 
 @pytest.mark.parametrize("scene", ["corridor", "slow_room"])
@@ -122,7 +205,8 @@ def test_tiny_learns_depth(tmp_path, scene):
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     print(f"learning check ({scene}): AbsRel (lsqr, %) trained {res['trained']:.2f} vs constant "
           f"{res['constant']:.2f} ({res['trained'] / res['constant']:.2f}x) after {STEPS} steps in "
-          f"{res['seconds']:.0f} s; fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}")
+          f"{res['seconds']:.0f} s; fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation "
+          f"direction against the truth (cos) {res['pose_cos']:.2f}")
     assert res["skipped"] == 0 and res["n_val"] >= 10
     assert res["spread"] >= MIN_SPREAD[scene], res
     assert res["trained"] <= RATIO[scene] * res["constant"], res
@@ -130,5 +214,7 @@ def test_tiny_learns_depth(tmp_path, scene):
         assert res["demo"]["beats_constant"], res["demo"]  # `make demo` shows this model in green
 
 
-if __name__ == "__main__":
-    print(json.dumps(learning_check(Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0)))
+if __name__ == "__main__":  # DIR SCENE [SEED] [--true-pose]
+    args = [a for a in sys.argv[1:] if a != "--true-pose"]
+    print(json.dumps(learning_check(Path(args[0]), args[1], int(args[2]) if len(args) > 2 else 0,
+                                    true_pose="--true-pose" in sys.argv)))
