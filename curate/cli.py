@@ -19,6 +19,7 @@ from typing import Annotated
 
 import typer
 
+from curate.config import bounds
 from curate.download.fetch import FORMAT, DownloadOptions, parse_extractor_args
 from curate.download.limiter import Limits
 from curate.executor import RayOptions, parse_resources
@@ -30,8 +31,8 @@ app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests
 Opt = typer.Option
 BASE = {
     "root": (Annotated[Path, Opt("--root", help="data root")], Path("data")),
-    "jobs": (Annotated[int, Opt("--jobs", "-j", min=1, help="videos processed in parallel (local executor: "
-                                "processes)")], 1),
+    "jobs": (Annotated[int, Opt("--jobs", "-j", **bounds("--jobs"),
+                                help="videos processed in parallel (local executor: processes)")], 1),
     "kind": (Annotated[str | None, Opt("--kind", help="slowtv or cribstv; default: cribstv when the manifest's "
                                        "file name starts with 'cribstv', else slowtv")], None),
     "wait": (Annotated[bool, Opt("--wait", help="when another kbr curate run holds ROOT/<dataset>, wait for it "
@@ -44,8 +45,9 @@ EXEC = {
                                               "ray://head:10001); default: start a local instance")], None),
     "ray_cpus": (Annotated[int | None, Opt("--ray-cpus", min=1, help="Ray: CPUs of the local instance "
                                            "(default: all)")], None),
-    "worker_retries": (Annotated[int, Opt("--worker-retries", min=0, help="re-runs of a video whose worker "
-                                          "process died (killed, out of memory)")], 3),
+    "worker_retries": (Annotated[int, Opt("--worker-retries", **bounds("--worker-retries"),
+                                          help="re-runs of a video whose worker process died (killed, out of "
+                                          "memory)")], 3),
     "ray_resources": (Annotated[list[str] | None, Opt("--ray-resources", help="Ray: per-stage request, e.g. "
                                                       "intrinsics:cpus=8,memory_gb=16,gpus=1 (stages: download, "
                                                       "shots, frames, intrinsics)")], None),
@@ -58,35 +60,44 @@ FRAMES = {
     "trim_end_s": (Annotated[float | None, Opt("--trim-end-s", help="SlowTV: trim at the end, s "
                                                "(default: --trim-s)")], None),
     "fps": (Annotated[float, Opt("--fps", min=0.001, help="sampling grid rate")], 10.0),
-    "keep": (Annotated[int, Opt("--keep", min=1, help="SlowTV: consecutive grid frames kept ...")], 100),
-    "every": (Annotated[int, Opt("--every", min=1, help="... out of every this many")], 250),
+    "keep": (Annotated[int, Opt("--keep", **bounds("--keep"), help="SlowTV: consecutive grid frames kept ...")], 100),
+    "every": (Annotated[int, Opt("--every", **bounds("--every"), help="... out of every this many")], 250),
     "image_format": (Annotated[str, Opt("--image-format", help="jpg or png")], "jpg"),
-    "jpeg_quality": (Annotated[int, Opt("--jpeg-quality", min=1, max=100)], 95),
-    "val_frac": (Annotated[float, Opt("--val-frac", min=0, max=1, help="SlowTV: share of each video's kept frames "
-                                   "on the train side of its split point (val after it, --split-gap between)")], 0.9),
-    "split_gap": (Annotated[int, Opt("--split-gap", min=0, help="SlowTV: gap frames each side of the split")], 100),
-    "shot_train_frac": (Annotated[float, Opt("--shot-train-frac", min=0, max=1,
+    "jpeg_quality": (Annotated[int, Opt("--jpeg-quality", **bounds("--jpeg-quality"))], 95),
+    "val_frac": (Annotated[float, Opt("--val-frac", **bounds("--val-frac"),
+                                      help="SlowTV: share of each video's kept frames on the train side of its "
+                                      "split point (val after it, --split-gap between)")], 0.9),
+    "split_gap": (Annotated[int, Opt("--split-gap", **bounds("--split-gap"),
+                                     help="SlowTV: gap frames each side of the split")], 100),
+    "shot_train_frac": (Annotated[float, Opt("--shot-train-frac", **bounds("--shot-train-frac"),
                                              help="CribsTV: share of each video's kept shots that train")], 0.95),
     "no_seek": (Annotated[bool, Opt("--no-seek", help="decode every frame instead of seeking past gaps")], False),
 }
 SHOTS = {
     "detector": (Annotated[str, Opt("--detector", help="CribsTV: adaptive or content")], "adaptive"),
-    "threshold": (Annotated[float | None, Opt("--threshold", help="detector threshold (its default if unset)")],
+    "threshold": (Annotated[float | None, Opt("--threshold", **bounds("--threshold"),
+                                              help="detector threshold (its default if unset)")],
                   None),
-    "detect_width": (Annotated[int, Opt("--detect-width", min=32, help="detect on frames ~this wide")], 320),
-    "shot_margin_s": (Annotated[float, Opt("--shot-margin-s", min=0, help="no frame this close to a cut")], 0.1),
-    "min_shot_s": (Annotated[float, Opt("--min-shot-s", min=0, help="shorter shots are rejected as short")], 1.0),
-    "static_px": (Annotated[float, Opt("--static-px", min=0, help="static below this motion (px/0.1 s @320)")],
+    "detect_width": (Annotated[int, Opt("--detect-width", **bounds("--detect-width"),
+                                        help="detect on frames ~this wide")], 320),
+    "shot_margin_s": (Annotated[float, Opt("--shot-margin-s", **bounds("--shot-margin-s"),
+                                           help="no frame this close to a cut")], 0.1),
+    "min_shot_s": (Annotated[float, Opt("--min-shot-s", **bounds("--min-shot-s"),
+                                        help="shorter shots are rejected as short")], 1.0),
+    "static_px": (Annotated[float, Opt("--static-px", **bounds("--static-px"),
+                                       help="static below this motion (px/0.1 s @320)")],
                   0.3),
-    "zoom_ratio": (Annotated[float, Opt("--zoom-ratio", min=0, max=1, help="zoom above this zoom share")], 0.6),
-    "blur_var": (Annotated[float, Opt("--blur-var", min=0, help="blur below this Laplacian variance @320")], 20.0),
+    "zoom_ratio": (Annotated[float, Opt("--zoom-ratio", **bounds("--zoom-ratio"),
+                                        help="zoom above this zoom share")], 0.6),
+    "blur_var": (Annotated[float, Opt("--blur-var", **bounds("--blur-var"),
+                                      help="blur below this Laplacian variance @320")], 20.0),
     "rejects": (Annotated[Path | None, Opt("--rejects", help="video_id,scene,reason CSV of manual rejects "
                                            "(default: <manifest stem>_rejects.csv beside the manifest)")], None),
 }
 COLMAP = {
     "colmap": (Annotated[bool, Opt("--colmap", help="also estimate each video's intrinsics with COLMAP")], False),
-    "colmap_frames": (Annotated[int, Opt("--colmap-frames", min=10, help="consecutive kept frames per "
-                                         "reconstruction")], 200),
+    "colmap_frames": (Annotated[int, Opt("--colmap-frames", **bounds("--colmap-frames"),
+                                         help="consecutive kept frames per reconstruction")], 200),
     "keep_workspace": (Annotated[bool, Opt("--keep-workspace", help="keep COLMAP's workspace under "
                                            "<dataset>/colmap/<video_id>/")], False),
 }

@@ -49,8 +49,8 @@ def fps_text(fps: float) -> str:
     return str(int(fps)) if float(fps).is_integer() else str(fps)
 
 
-# (option, attribute path, lowest, highest): the ranges the CLI's options also state (curate/cli.py); fields
-# without an option are named as the attribute
+# (option, attribute path, lowest, highest): checked by CurateConfig and given to the CLI's options (`bounds`);
+# fields without an option are named as the attribute
 _RANGES = (
     ("--jobs", "jobs", 1, None), ("--keep", "keep", 1, None), ("--every", "every", 1, None),
     ("--jpeg-quality", "jpeg_quality", 1, 100), ("--val-frac", "val_frac", 0, 1), ("--split-gap", "split_gap", 0, None),
@@ -61,6 +61,12 @@ _RANGES = (
     ("--static-px", "thresholds.static_px", 0, None), ("--zoom-ratio", "thresholds.zoom_ratio", 0, 1),
     ("--blur-var", "thresholds.blur_var", 0, None), ("--colmap-frames", "intrinsics.n_frames", 10, None),
 )
+
+
+def bounds(option: str) -> dict:
+    """Typer's ``min``/``max`` of a CLI option from `_RANGES`, so the CLI and `CurateConfig.check` share one table."""
+    lo, hi = next((lo, hi) for opt, _, lo, hi in _RANGES if opt == option)
+    return {k: v for k, v in (("min", lo), ("max", hi)) if v is not None}
 
 
 def _check_range(option: str, value, lo, hi) -> None:

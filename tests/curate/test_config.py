@@ -39,3 +39,22 @@ def test_out_of_range_is_one_line_naming_the_option(tmp_path, over, option):
 def test_a_string_where_a_number_belongs(tmp_path):
     with pytest.raises(ConfigError, match=r"^--jobs '2': must be a finite number$"):
         CurateConfig(root=tmp_path, jobs="2")
+
+
+def test_cli_options_take_their_bounds_from_the_config_table():
+    # One table for the CLI's ranges and CurateConfig's checks: a bound written into an option by hand drifts.
+    import typer
+
+    from curate.cli import app
+    from curate.config import _RANGES
+
+    params = {}
+    for command in typer.main.get_command(app).commands.values():
+        params.update({o: p for p in command.params for o in p.opts if o.startswith("--")})
+    checked = 0
+    for option, _, lo, hi in _RANGES:
+        if not option.startswith("--"):
+            continue
+        assert (params[option].min, params[option].max) == (lo, hi), option
+        checked += 1
+    assert checked == 16
