@@ -80,7 +80,7 @@ def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, 
     identity = None
     if automask:
         identity = torch.cat([photometric_error(imgs[:, j], target, ssim_alpha) for j in range(1, N)], 1)
-    total, photo_sum, smooth_sum, mask_frac = 0.0, 0.0, 0.0, 0.0
+    total, parts = 0.0, []  # parts: per scale (photo, smooth, mask share), read back once below
     for s, disp in enumerate(disps):
         disp = disp.float()
         _, depth = disp_to_depth(resize_like(disp, target), min_depth, max_depth)
@@ -102,15 +102,14 @@ def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, 
             capture.update(target=target[0].detach().cpu(), disp=resize_like(disp, target)[0].detach().cpu(),
                            warped=warped[0][0].detach().float().cpu(), automask=mask[0].detach().cpu())
         total = total + photo + smooth
-        photo_sum += float(photo.detach())
-        smooth_sum += float(smooth.detach())
-        mask_frac += float(mask.float().mean())
+        parts.append(torch.stack([photo.detach(), smooth.detach(), mask.float().mean()]))
     n = len(disps)
     sig0 = disps[0].detach().float()
-    stats = {"photo": photo_sum / n, "smooth": smooth_sum / n, "automask": mask_frac / n,
-             "sigmoid": float(sig0.mean()), "sigmoid_std": float(sig0.std()),
-             "fx": float(K[:, 0, 0].detach().mean() / W), "fy": float(K[:, 1, 1].detach().mean() / H),
-             "cx": float(K[:, 0, 2].detach().mean() / W), "cy": float(K[:, 1, 2].detach().mean() / H)}
+    Kd = K.detach().mean(0)
+    # One device-to-host copy for every logged number (each float() of a CUDA tensor is a sync of its own).
+    values = torch.cat([torch.stack(parts).mean(0), torch.stack([sig0.mean(), sig0.std()]),
+                        torch.stack([Kd[0, 0] / W, Kd[1, 1] / H, Kd[0, 2] / W, Kd[1, 2] / H])]).tolist()
+    stats = dict(zip(("photo", "smooth", "automask", "sigmoid", "sigmoid_std", "fx", "fy", "cx", "cy"), values))
     return total / n, stats
 
 
