@@ -65,16 +65,30 @@ def abs_rel_constant(depth: np.ndarray) -> float:
     return depth_metrics(np.full_like(depth, 1 / np.mean(1 / depth)), depth)["abs_rel"]
 
 
-@torch.no_grad()
-def learned_focal(ckpt: Path, paths: list[Path], size: tuple[int, int]) -> float:
-    """The pose net's mean fx / W over consecutive val pairs shown at the network size (no augmentation)."""
+def trained_pose_net(ckpt: Path) -> torch.nn.Module:
+    """The pose net of a checkpoint, in eval mode."""
     ck = load_checkpoint(ckpt)
     net = build_pose_net({**ck["config"]["model"]["pose"], "pretrained": False})
     net.load_state_dict(ck["model"]["pose"])
-    net.eval()
+    return net.eval()
+
+
+@torch.no_grad()
+def learned_focal(ckpt: Path, paths: list[Path], size: tuple[int, int]) -> float:
+    """The pose net's mean fx / W over consecutive val pairs shown at the network size (no augmentation)."""
+    net = trained_pose_net(ckpt)
     imgs = torch.stack([load_image(p, size)[0] for p in paths])
     _, K = net(imgs[:-1], imgs[1:])
     return float(K[:, 0, 0].mean() / size[1])
+
+
+def true_motion(scene, a: int, b: int) -> np.ndarray:
+    """(4, 4) true transform of frame ``a``'s camera points into frame ``b``'s: ``[R_b^T R_a | R_b^T (c_a - c_b)]``
+    (``scene.pose`` is camera-to-world)."""
+    (Ra, ca), (Rb, cb) = scene.pose(a), scene.pose(b)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rb.T @ Ra, Rb.T @ (ca - cb)
+    return T
 
 
 @torch.no_grad()
@@ -83,13 +97,10 @@ def pose_direction(ckpt: Path, rows: list[dict], root: Path, scene, size: tuple[
     """Mean cosine between the learned and the true translation direction over pairs (frame f, f + gap), f every
     ``every`` frames of the whole clip (the val frames alone see one stretch of the path, one direction).
 
-    The true motion of view a into view b is ``R_b^T (c_a - c_b)`` (``scene.pose`` is camera-to-world); 1 is a
-    pose net that reads the direction of the motion, about 0 one that does not (issue 16).
+    The true motion is :func:`true_motion`'s; 1 is a pose net that reads the direction of the motion, about 0 one
+    that does not (issue 16).
     """
-    ck = load_checkpoint(ckpt)
-    net = build_pose_net({**ck["config"]["model"]["pose"], "pretrained": False})
-    net.load_state_dict(ck["model"]["pose"])
-    net.eval()
+    net = trained_pose_net(ckpt)
     by_frame = {x["frame"]: root / x["path"] for x in rows}
     pairs = [(f, f + gap) for f in sorted(by_frame)[::every] if f + gap in by_frame]
     a = torch.stack([load_image(by_frame[f], size)[0] for f, _ in pairs])
@@ -97,8 +108,7 @@ def pose_direction(ckpt: Path, rows: list[dict], root: Path, scene, size: tuple[
     T, _ = net(a, b)
     cos = []
     for (f, g), t in zip(pairs, T[:, :3, 3].double().numpy()):
-        (_, ca), (Rb, cb) = scene.pose(f), scene.pose(g)
-        true = Rb.T @ (ca - cb)
+        true = true_motion(scene, f, g)[:3, 3]
         cos.append(float(t @ true / (np.linalg.norm(t) * np.linalg.norm(true) + 1e-12)))
     return float(np.mean(cos))
 
@@ -121,9 +131,8 @@ def true_pose_loss(scene, scale: float):
     plain = objective.KBRModel.forward
 
     def pose(t: int, s: int, flip: bool) -> np.ndarray:
-        (Rt, ct), (Rs, cs) = scene.pose(t), scene.pose(s)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = Rs.T @ Rt, Rs.T @ (ct - cs) * scale
+        T = true_motion(scene, t, s)
+        T[:3, 3] *= scale
         mirror = np.diag([-1.0, 1.0, 1.0, 1.0])
         return mirror @ T @ mirror if flip else T
 
@@ -166,7 +175,8 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, true_pose: bo
     with true_pose_loss(scene, TRUE_POSE_SCALE[scene_name]) if true_pose else nullcontext():
         summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=STEPS, progress=False)
 
-    rows = [x for x in pq.read_table(data / "index" / "frames.parquet").to_pylist() if x["split"] == "val"]
+    index = pq.read_table(data / "index" / "frames.parquet").to_pylist()
+    rows = [x for x in index if x["split"] == "val"]
     assert len(rows) >= 10
     gt = module.render_depth(scene, [x["frame"] for x in rows])  # grid frame k is source frame k (10 FPS clips)
     size = tuple(cfg["data"]["size"])
@@ -191,8 +201,7 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, true_pose: bo
             "fx_w": learned_focal(tmp_path / "run" / "last.pt", paths, size),
             "fx_w_true": float(K[0, 0] / scene.size[0]), "spread": spread,
             "pose_cos": None if true_pose else pose_direction(  # with the true pose the pose net never trained
-                tmp_path / "run" / "last.pt", pq.read_table(data / "index" / "frames.parquet").to_pylist(),
-                tmp_path / "data", scene, size)}
+                tmp_path / "run" / "last.pt", index, tmp_path / "data", scene, size)}
 
 
 @pytest.mark.parametrize("scene", ["corridor", "slow_room"])
