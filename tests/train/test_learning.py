@@ -5,8 +5,9 @@ self-supervised only (its default augmentations on), and compare the least-squar
 Two scenes (issue 16), both in the suite, each in a fresh process as a user's run is (a few minutes each on 2
 cores): the corridor (walls 1.6 m away, colour-block textures) and the slow room (a SlowTV-like camera drifting
 4-6 cm and 0.4 degrees per frame through a noise-textured 6 x 2.7 x 11 m room).
-``python -m tests.train.test_learning DIR SCENE [SEED] [--true-pose]`` runs one check and prints its numbers as
-JSON; ``--true-pose`` trains with the scene's true poses and K instead of the pose net's (issue 16's diagnostic).
+``python -m tests.train.test_learning DIR SCENE [SEED] [--given pose|depth] [--steps N]`` runs one check and prints
+its numbers as JSON; ``--given pose`` trains with the scene's true poses and K instead of the pose net's,
+``--given depth`` with its true depth and K instead of the depth net's (issue 16's diagnostics).
 """
 
 from __future__ import annotations
@@ -91,14 +92,21 @@ def true_motion(scene, a: int, b: int) -> np.ndarray:
     return T
 
 
-@torch.no_grad()
-def pose_direction(ckpt: Path, rows: list[dict], root: Path, scene, size: tuple[int, int], gap: int = 3,
-                   every: int = 20) -> float:
-    """Mean cosine between the learned and the true translation direction over pairs (frame f, f + gap), f every
-    ``every`` frames of the whole clip (the val frames alone see one stretch of the path, one direction).
+def yaw_deg(R: np.ndarray) -> float:
+    """Rotation about the camera's y axis (degrees) of a (3, 3) rotation."""
+    return float(np.degrees(np.arctan2(R[0, 2], R[2, 2])))
 
-    The true motion is :func:`true_motion`'s; 1 is a pose net that reads the direction of the motion, about 0 one
-    that does not (issue 16).
+
+@torch.no_grad()
+def pose_against_truth(ckpt: Path, rows: list[dict], root: Path, scene, size: tuple[int, int], gap: int = 3,
+                       every: int = 20) -> dict:
+    """How the learned pose compares with the true one over pairs (frame f, f + gap), f every ``every`` frames of
+    the whole clip (the val frames alone see one stretch of the path, one direction).
+
+    Returns ``cos``: the mean cosine between the learned and the true translation direction (1: the pose net reads
+    the direction of the motion, about 0: it does not); ``yaw``, ``yaw_true``: the mean absolute yaw over the
+    pairs, learned and true (degrees); ``yaw_corr``: their correlation (None where the true yaw does not vary).
+    The true motion is :func:`true_motion`'s (issue 16).
     """
     net = trained_pose_net(ckpt)
     by_frame = {x["frame"]: root / x["path"] for x in rows}
@@ -106,50 +114,79 @@ def pose_direction(ckpt: Path, rows: list[dict], root: Path, scene, size: tuple[
     a = torch.stack([load_image(by_frame[f], size)[0] for f, _ in pairs])
     b = torch.stack([load_image(by_frame[g], size)[0] for _, g in pairs])
     T, _ = net(a, b)
-    cos = []
-    for (f, g), t in zip(pairs, T[:, :3, 3].double().numpy()):
-        true = true_motion(scene, f, g)[:3, 3]
-        cos.append(float(t @ true / (np.linalg.norm(t) * np.linalg.norm(true) + 1e-12)))
-    return float(np.mean(cos))
+    cos, yaw, yaw_true = [], [], []
+    for (f, g), learned in zip(pairs, T.double().numpy()):
+        true = true_motion(scene, f, g)
+        t, tt = learned[:3, 3], true[:3, 3]
+        cos.append(float(t @ tt / (np.linalg.norm(t) * np.linalg.norm(tt) + 1e-12)))
+        yaw.append(yaw_deg(learned[:3, :3]))
+        yaw_true.append(yaw_deg(true[:3, :3]))
+    corr = float(np.corrcoef(yaw, yaw_true)[0, 1]) if np.std(yaw_true) > 1e-9 and np.std(yaw) > 0 else None
+    return {"cos": float(np.mean(cos)), "yaw": float(np.mean(np.abs(yaw))),
+            "yaw_true": float(np.mean(np.abs(yaw_true))), "yaw_corr": corr}
 
 
-# The true-pose diagnostic's translation units: metres times this puts the scene's typical depth (5 m in the
-# room, 2 m in the corridor) near the depth an untrained net predicts (0.2 at sigmoid 0.5).
+# The oracle diagnostics' units: metres times this puts the scene's typical depth (5 m in the room, 2 m in the
+# corridor) near the depth an untrained net predicts (0.2 at sigmoid 0.5).
 TRUE_POSE_SCALE = {"corridor": 0.1, "slow_room": 0.04}
+ORACLES = ("pose", "depth")
 
 
 @contextmanager
-def true_pose_loss(scene, scale: float):
-    """Train with the scene's true poses and K in the loss instead of the pose net's (a diagnostic, issue 16).
+def oracle_loss(module, scene, scale: float, given: str):
+    """Train with part of the scene's truth in the loss (a diagnostic, issue 16), the scene's K always.
 
-    Every training batch's sample carries its target frame, its gap k and whether it was flipped, so the loss
-    gets ``T = [R_s^T R_t | R_s^T (c_t - c_s) * scale]`` for the supports t - k and t + k (a flipped sample gets
-    the mirrored pose) and the scene's K at the network size. Validation batches (no frames) use the pose net.
+    ``given="pose"``: the true poses ``T = [R_s^T R_t | R_s^T (c_t - c_s) * scale]`` for the supports t - k and
+    t + k instead of the pose net's (which then never trains): what the depth net and the loss reach when the
+    pose is right. ``given="depth"``: the true depth (metres * ``scale``, as the depth net's sigmoid disparities
+    at every scale) instead of the depth net's: what the pose net learns when the depth is right.
+
+    Every training batch's sample carries its target frame, its gap k and whether it was flipped (a flipped
+    sample gets the mirrored pose or depth). Validation batches (no frames) use both nets.
     """
     from train import objective
 
+    if given not in ORACLES:
+        raise ValueError(f"given must be one of {ORACLES}, got {given!r}")
     plain = objective.KBRModel.forward
+    mirror = np.diag([-1.0, 1.0, 1.0, 1.0])
+    depths: dict[int, torch.Tensor] = {}
 
     def pose(t: int, s: int, flip: bool) -> np.ndarray:
         T = true_motion(scene, t, s)
         T[:3, 3] *= scale
-        mirror = np.diag([-1.0, 1.0, 1.0, 1.0])
         return mirror @ T @ mirror if flip else T
+
+    def depth(frame: int, flip: bool, hw: tuple[int, int]) -> torch.Tensor:
+        if frame not in depths:
+            d = torch.from_numpy(module.render_depth(scene, [frame]))[:, None]
+            depths[frame] = F.interpolate(d, size=hw, mode="area")[0] * scale
+        return depths[frame].flip(-1) if flip else depths[frame]
 
     def forward(self, batch):
         if "meta" not in batch:
             return plain(self, batch)
         B, _, _, H, W = batch["imgs"].shape
-        poses = iter([torch.tensor(np.stack([pose(m["frame"], m["frame"] + sign * int(k), "flip" in m["augs"])
-                                             for m, k in zip(batch["meta"], batch["k"])]), dtype=torch.float32)
-                      for sign in (-1, 1)])
-        K = scale_intrinsics(torch.tensor(scene.K, dtype=torch.float32), W / scene.size[0], H / scene.size[1])
         m, lc = self.model_cfg, self.loss_cfg
+        flips = ["flip" in x["augs"] for x in batch["meta"]]
+        depth_net, pose_net, unused = self.depth, self.pose, self.depth
+        if given == "pose":
+            poses = iter([torch.tensor(np.stack([pose(x["frame"], x["frame"] + sign * int(k), f) for x, k, f in
+                                                 zip(batch["meta"], batch["k"], flips)]), dtype=torch.float32)
+                          for sign in (-1, 1)])
+            pose_net, unused = (lambda a, b: (next(poses), None)), self.pose
+        else:
+            d = torch.stack([depth(x["frame"], f, (H, W)) for x, f in zip(batch["meta"], flips)])
+            lo, hi = 1 / m.depth.max_depth, 1 / m.depth.min_depth
+            sig = ((1 / d - lo) / (hi - lo)).clamp(0, 1)
+            disps = [sig] + [F.interpolate(sig, scale_factor=0.5**s, mode="area") for s in range(1, 4)]
+            depth_net = lambda x: disps  # noqa: E731
+        K = scale_intrinsics(torch.tensor(scene.K, dtype=torch.float32), W / scene.size[0], H / scene.size[1])
         loss, stats = objective.compute_loss(
-            self.depth, lambda a, b: (next(poses), None), batch["imgs"], batch["aug"], K.expand(B, 3, 3),
-            learn_K=False, ssim_alpha=lc.ssim_alpha, smooth_weight=lc.smooth_weight, automask=lc.automask,
+            depth_net, pose_net, batch["imgs"], batch["aug"], K.expand(B, 3, 3), learn_K=False,
+            ssim_alpha=lc.ssim_alpha, smooth_weight=lc.smooth_weight, automask=lc.automask,
             min_reproj=lc.min_reproj, min_depth=m.depth.min_depth, max_depth=m.depth.max_depth, capture=self.capture)
-        return loss + 0 * sum(p.sum() for p in self.pose.parameters()), stats
+        return loss + 0 * sum(p.sum() for p in unused.parameters()), stats  # the unused net: no missing grads
 
     objective.KBRModel.forward = forward
     try:
@@ -158,12 +195,16 @@ def true_pose_loss(scene, scale: float):
         objective.KBRModel.forward = plain
 
 
-def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, true_pose: bool = False) -> dict:
-    """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true.
+def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | None = None,
+                   steps: int = STEPS) -> dict:
+    """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true, and the
+    learned pose against the true one (:func:`pose_against_truth`).
 
-    ``true_pose``: train with the true poses and K (:func:`true_pose_loss`): what the depth net and the loss reach
-    when the pose is right.
+    ``given``: ``pose`` or ``depth``, train with that part of the truth and the true K (:func:`oracle_loss`).
+    ``steps``: a multiple of ``tiny``'s 50-step epoch; the schedule is stretched to it (the drop stays at 2/3).
     """
+    if steps % 50:
+        raise ValueError(f"steps must be a multiple of 50 (tiny's epoch), got {steps}")
     module, n_frames = SCENES[scene_name]
     manifest, scene = module.write_fixture(tmp_path / "videos", n_frames=n_frames)
     r = CliRunner().invoke(curate_app, ["all", str(manifest), "--root", str(tmp_path / "data"), "--trim-s", "0",
@@ -171,9 +212,10 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, true_pose: bo
     assert r.exit_code == 0, r.output
     data = next(p for p in (tmp_path / "data").iterdir() if (p / "index" / "frames.parquet").exists())
     torch.manual_seed(seed)
-    cfg = load_config("tiny", OVERRIDES + [f"seed={seed}"])
-    with true_pose_loss(scene, TRUE_POSE_SCALE[scene_name]) if true_pose else nullcontext():
-        summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=STEPS, progress=False)
+    schedule = [] if steps == STEPS else [f"optim.epochs={steps // 50}", f"optim.drop_epoch={steps / 75}"]
+    cfg = load_config("tiny", OVERRIDES + schedule + [f"seed={seed}"])
+    with oracle_loss(module, scene, TRUE_POSE_SCALE[scene_name], given) if given else nullcontext():
+        summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=steps, progress=False)
 
     index = pq.read_table(data / "index" / "frames.parquet").to_pylist()
     rows = [x for x in index if x["split"] == "val"]
@@ -195,12 +237,14 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, true_pose: bo
         verdict = demo_run(tmp_path / "demo", data, tmp_path / "run")
         verdict = {"beats_constant": verdict["beats_constant"], "trained": verdict["trained"],
                    "constant": verdict["constant"]}
-    return {"demo": verdict, "scene": scene_name, "seed": seed, "trained": trained, "constant": constant,
+    return {"demo": verdict, "scene": scene_name, "seed": seed, "given": given, "steps": steps,
+            "trained": trained, "constant": constant,
             "n_val": len(rows), "skipped": summary["skipped"], "seconds": summary["seconds"],
             "warnings": summary["warnings"],
             "fx_w": learned_focal(tmp_path / "run" / "last.pt", paths, size),
             "fx_w_true": float(K[0, 0] / scene.size[0]), "spread": spread,
-            "pose_cos": None if true_pose else pose_direction(  # with the true pose the pose net never trained
+            # with the true pose the pose net never trained
+            "pose": None if given == "pose" else pose_against_truth(
                 tmp_path / "run" / "last.pt", index, tmp_path / "data", scene, size)}
 
 
@@ -215,7 +259,8 @@ def test_tiny_learns_depth(tmp_path, scene):
     print(f"learning check ({scene}): AbsRel (lsqr, %) trained {res['trained']:.2f} vs constant "
           f"{res['constant']:.2f} ({res['trained'] / res['constant']:.2f}x) after {STEPS} steps in "
           f"{res['seconds']:.0f} s; fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation "
-          f"direction against the truth (cos) {res['pose_cos']:.2f}")
+          f"direction against the truth (cos) {res['pose']['cos']:.2f}; mean |yaw| over 3 frames learned "
+          f"{res['pose']['yaw']:.2f}, true {res['pose']['yaw_true']:.2f} degrees")
     assert res["skipped"] == 0 and res["n_val"] >= 10
     assert res["spread"] >= MIN_SPREAD[scene], res
     assert res["trained"] <= RATIO[scene] * res["constant"], res
@@ -223,7 +268,19 @@ def test_tiny_learns_depth(tmp_path, scene):
         assert res["demo"]["beats_constant"], res["demo"]  # `make demo` shows this model in green
 
 
-if __name__ == "__main__":  # DIR SCENE [SEED] [--true-pose]
-    args = [a for a in sys.argv[1:] if a != "--true-pose"]
-    print(json.dumps(learning_check(Path(args[0]), args[1], int(args[2]) if len(args) > 2 else 0,
-                                    true_pose="--true-pose" in sys.argv)))
+def main(argv: list[str]) -> dict:
+    """``DIR SCENE [SEED] [--given pose|depth] [--steps N]``: one check, its numbers as a dict."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m tests.train.test_learning", description=__doc__.split("\n\n")[0])
+    p.add_argument("dir", type=Path)
+    p.add_argument("scene", choices=sorted(SCENES))
+    p.add_argument("seed", type=int, nargs="?", default=0)
+    p.add_argument("--given", choices=ORACLES, help="train with this part of the truth and the true K")
+    p.add_argument("--steps", type=int, default=STEPS, help="a multiple of 50 (default %(default)s)")
+    a = p.parse_args(argv)
+    return learning_check(a.dir, a.scene, a.seed, a.given, a.steps)
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(sys.argv[1:])))
