@@ -23,13 +23,15 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from curate.assemble import build_index
 from curate.config import CurateConfig
 from curate.download.fetch import DownloadTask, fetch_video, invalidate
-from curate.executor import STAGES, Executor, StageResult, T, console, make_executor
+from curate.download.limiter import Limits
+from curate.executor import STAGES, Executor, ExecutorError, LocalExecutor, RayOptions, StageResult, T, console
 from curate.frames import DONE, FrameTask, extract_video, params_options, verify
 from curate.index import index_dir
 from curate.intrinsics import colmap
 from curate.intrinsics.estimate import IntrinsicsTask, estimate_video, read_frames
 from curate.intrinsics.resolve import default_k
 from curate.manifest import ManifestRow
+from curate.ray_executor import RayExecutor
 from curate.report import stats, write_report
 from curate.shots.detect import detect_video
 from curate.state import plans
@@ -293,3 +295,26 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
         if outcome is not None:
             outcome.update(repaired=repaired, stats=summary)
         return tables
+
+
+def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits, retries: int = 3,
+                  gpu_probe: Callable[[], bool] | None = None) -> Executor:
+    """The executor a run asked for.
+
+    Args:
+        kind: ``local`` or ``ray``.
+        jobs: local: processes (1: in this process).
+        ray_options: Ray: cluster address, local size, per-stage requests.
+        limits: the download budget shared by every worker.
+        retries: re-runs of a task whose worker died.
+        gpu_probe: Ray: says whether a stage asking for ``gpus="auto"`` can use one (the intrinsics stage
+            passes "pycolmap is a CUDA build"); None: never.
+
+    Raises:
+        ExecutorError: an unknown `kind`, or Ray cannot start.
+    """
+    if kind == "local":
+        return LocalExecutor(jobs, limits, retries)
+    if kind == "ray":
+        return RayExecutor(ray_options, limits, retries=retries, gpu_probe=gpu_probe)
+    raise ExecutorError(f"--executor {kind!r}: choose local or ray")

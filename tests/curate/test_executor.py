@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from curate.executor import GiB, LocalExecutor, Resources, parse_resources, ray_request
+from curate.executor import GiB, LocalExecutor, Resources, parse_resources
+from curate.ray_executor import ray_request
 from curate.frames import FrameTask
 from tests.helpers import REPO, curate, kill_worker, same_index, tables
 
