@@ -8,8 +8,8 @@ import sys
 import pytest
 
 from curate.executor import GiB, LocalExecutor, Resources, parse_resources
-from curate.ray_executor import ray_request
 from curate.frames import FrameTask
+from curate.ray_executor import ray_request
 from tests.helpers import REPO, curate, kill_worker, same_index, tables
 
 LARGEST = {"CPU": 2.0, "memory": 16 * GiB, "GPU": 0.0}
