@@ -58,7 +58,8 @@ def data_wait(cfg: dict, data: Path, bs: int, workers: int, dev, model, opt, ste
     import torch
 
     from train.augment import apply_batch
-    from train.trainer import aug_config, build_datasets, build_loader
+    from train.loader import build_loader
+    from train.trainer import aug_config, build_datasets
 
     sets = build_datasets(cfg, [data], defer_photometric=True)
     loader = build_loader(sets, [bs * (steps + 1)], bs, workers, aug_config(cfg))
@@ -101,8 +102,9 @@ def main() -> None:
 
     from train.augment import apply_batch
     from train.config import load_config
+    from train.loader import build_loader
     from train.objective import KBRModel
-    from train.trainer import aug_config, build_datasets, build_loader
+    from train.trainer import aug_config, build_datasets
 
     cfg = load_config(args.config, args.set)
     cfg["model"]["depth"]["pretrained"] = cfg["model"]["pose"]["pretrained"] = False  # no hub here

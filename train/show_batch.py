@@ -22,7 +22,8 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from train.data import MixedBatchSampler, MixedDataset, SupportDataset, load_image
+from train.data import SupportDataset, load_image
+from train.loader import MixedBatchSampler, MixedDataset
 
 TILE_H = 160  # display height of every image of a row
 GAP, TEXT_H = 6, 16

@@ -36,7 +36,7 @@ import torch.nn as nn
 from train.augment import AugConfig, apply_batch
 from train.checkpoints import init_depth_weights, load_checkpoint
 from train.config import ConfigError, DataConfig, ModelConfig, OptimConfig, TrainConfig, check_config, save_config
-from train.data import N_PER_EPOCH, DataError, DatasetSpec, SupportDataset, _lookup, build_loader
+from train.data import N_PER_EPOCH, DataError, DatasetSpec, SupportDataset, _lookup
 from train.distributed import (
     all_gather_object,
     all_reduce_mean,
@@ -47,6 +47,7 @@ from train.distributed import (
     init_distributed,
     wrap_ddp,
 )
+from train.loader import build_loader
 from train.models import check_encoders, format_param_counts, param_counts
 from train.monitor import CollapseMonitor, validation_spread
 from train.objective import KBRModel

@@ -11,16 +11,8 @@ from tests.helpers import make_dataset, tiny_cfg
 from train.araug import fit_pixels
 from train.augment import AugConfig
 from train.config import load_config
-from train.data import (
-    DataError,
-    DatasetSpec,
-    MixedBatchSampler,
-    MixedDataset,
-    SupportDataset,
-    build_loader,
-    collate,
-    load_image,
-)
+from train.data import DataError, DatasetSpec, SupportDataset, load_image
+from train.loader import MixedBatchSampler, MixedDataset, build_loader, collate
 from train.trainer import build_datasets, dataset_specs, fit
 
 

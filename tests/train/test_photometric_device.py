@@ -13,7 +13,8 @@ import torch
 
 from tests.helpers import tiny_cfg
 from train.augment import AugConfig, apply_batch, apply_photometric, photometric, photometric_plan
-from train.data import DatasetSpec, SupportDataset, build_loader, collate
+from train.data import DatasetSpec, SupportDataset
+from train.loader import build_loader, collate
 from train.trainer import fit
 
 AUG = AugConfig(jitter=1.0, randaug=1.0, cutout=1.0, araug=0.7, araug_ref=(48, 64))
