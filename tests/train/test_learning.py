@@ -201,10 +201,18 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
     learned pose against the true one (:func:`pose_against_truth`).
 
     ``given``: ``pose`` or ``depth``, train with that part of the truth and the true K (:func:`oracle_loss`).
-    ``steps``: a multiple of ``tiny``'s 50-step epoch; the schedule is stretched to it (the drop stays at 2/3).
+    ``steps``: a multiple of ``tiny``'s epoch (its samples per epoch over its batch size); the schedule is
+    stretched to it, the drop at the same share of training.
     """
-    if steps % 50:
-        raise ValueError(f"steps must be a multiple of 50 (tiny's epoch), got {steps}")
+    cfg = load_config("tiny", OVERRIDES + [f"seed={seed}"])
+    optim, per_epoch = cfg["optim"], cfg["data"]["n_per_epoch"]["default"] // cfg["data"]["batch_size"]
+    if steps % per_epoch:
+        raise ValueError(f"steps must be a multiple of {per_epoch} (tiny's epoch), got {steps}")
+    if steps != optim["epochs"] * per_epoch:
+        epochs = steps // per_epoch
+        cfg = load_config("tiny", OVERRIDES + [f"optim.epochs={epochs}",
+                                               f"optim.drop_epoch={optim['drop_epoch'] * epochs / optim['epochs']}",
+                                               f"seed={seed}"])
     module, n_frames = SCENES[scene_name]
     manifest, scene = module.write_fixture(tmp_path / "videos", n_frames=n_frames)
     r = CliRunner().invoke(curate_app, ["all", str(manifest), "--root", str(tmp_path / "data"), "--trim-s", "0",
@@ -212,8 +220,6 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
     assert r.exit_code == 0, r.output
     data = next(p for p in (tmp_path / "data").iterdir() if (p / "index" / "frames.parquet").exists())
     torch.manual_seed(seed)
-    schedule = [] if steps == STEPS else [f"optim.epochs={steps // 50}", f"optim.drop_epoch={steps / 75}"]
-    cfg = load_config("tiny", OVERRIDES + schedule + [f"seed={seed}"])
     with oracle_loss(module, scene, TRUE_POSE_SCALE[scene_name], given) if given else nullcontext():
         summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=steps, progress=False)
 
@@ -277,7 +283,7 @@ def main(argv: list[str]) -> dict:
     p.add_argument("scene", choices=sorted(SCENES))
     p.add_argument("seed", type=int, nargs="?", default=0)
     p.add_argument("--given", choices=ORACLES, help="train with this part of the truth and the true K")
-    p.add_argument("--steps", type=int, default=STEPS, help="a multiple of 50 (default %(default)s)")
+    p.add_argument("--steps", type=int, default=STEPS, help="a multiple of tiny's epoch (default %(default)s)")
     a = p.parse_args(argv)
     return learning_check(a.dir, a.scene, a.seed, a.given, a.steps)
 
