@@ -170,8 +170,9 @@ def table_cmd(
 
 @app.command("convert")
 def convert_cmd(
-    dataset: Annotated[str, typer.Argument(help="kitti_eigen_benchmark | syns_val | syns_test | ddad | "
-                                           "diode_indoors | diode_outdoor | sintel | nyud | tum | mannequin")],
+    dataset: Annotated[str, typer.Argument(help="kitti_eigen_benchmark | kitti_eigen | kitti_eigen_zhou | syns_val | "
+                                           "syns_test | ddad | diode_indoors | diode_outdoor | sintel | nyud | tum | "
+                                           "mannequin")],
     src: Annotated[Path, typer.Argument(help="the dataset's root, as unpacked from its official archives")],
     out: Out = Path("targets.npz"),
     split: Annotated[Path | None, typer.Option("--split", help="split file (dataset-specific; see the docs)")] = None,

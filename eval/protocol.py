@@ -42,12 +42,26 @@ class Difference:
 
 
 DIFFERENCES: tuple[Difference, ...] = (
-    Difference("kitti_K", "KITTI Eigen-benchmark intrinsics (convert)",
+    Difference("kitti_K", "KITTI intrinsics: Eigen, Eigen-Zhou, Eigen-benchmark (convert)",
                "`K_02`/`K_03` of `calib_cam_to_cam.txt`: the unrectified camera",
                "`P_rect_02`/`P_rect_03`: the rectified camera the depth maps are in",
                "the point clouds are back-projected with the wrong focal length and centre; moves F-Score by points",
                "monodepth_benchmark `api/data/export_kitti_targets.py` (`Ks.append(cam2cam[f'K_0{cam}'])`), "
                "the export behind slowtv_monodepth `api/data/export_gt/export_all.sh`"),
+    Difference("kitti_eigen_depth", "KITTI Eigen depth of a velodyne point (convert)",
+               "the velodyne's forward distance x (`use_velo_depth`), as Eigen, Garg and monodepth2's export",
+               "the camera z of the projected point",
+               "x is measured from the velodyne, about 0.27 m behind the cameras, so every target is about 0.27 m too "
+               "far (the error Eigen-benchmark's improved ground truth removes)",
+               "monodepth_benchmark `api/data/export_kitti_targets.py` (`use_velo_depth = split == 'eigen'`), "
+               "slowtv_monodepth `src/devkits/kitti_raw.py` `project_velo`"),
+    Difference("kitti_eigen_zbuffer", "KITTI Eigen points that share a pixel (convert)",
+               "the last point in the file wins, then each group of the index `y*(W-1)+x-1` writes its nearest "
+               "depth at its first point's pixel (the index also joins a row's last column to the next row's first)",
+               "the nearest return wins at each pixel",
+               "far points seen through near ones stay in the ground truth where the index groups two pixels; the "
+               "Garg crop removes the edge columns where that happens",
+               "slowtv_monodepth `src/devkits/kitti_raw.py` `points2depth`, monodepth2 `kitti_utils.py` `sub2ind`"),
     Difference("nyud_crop", "NYUD-v2 crop (score)",
                "the Eigen crop (rows 0.408-0.992 H, cols 0.036-0.964 W)",
                "the NYUD border crop (rows 45:471, cols 41:601 at 480x640)",
@@ -103,6 +117,24 @@ DIFFERENCES: tuple[Difference, ...] = (
                "the mean rank is over the metric columns only",
                "rank is computed after the improvement column is inserted",
                "slowtv_monodepth `api/eval/generate_tables.py` `add_multitask_metrics`"),
+)
+
+# Where the authors' KITTI Eigen evaluation (and so ``kbr``) differs from monodepth2's ``evaluate_depth.py``, the
+# protocol most self-supervised papers report. Neither protocol changes these; the options that reproduce
+# monodepth2's numbers are named.
+MONODEPTH2: tuple[tuple[str, str], ...] = (
+    ("alignment", "the authors fit scale and shift by least squares in disparity (`--align lsqr`, the default); "
+                  "monodepth2 scales each image by the median ratio (`--align median`), or by 5.4 for stereo "
+                  "models (`--align 5.4`)"),
+    ("units", "our abs_rel, log_rmse and delta are x100 monodepth2's (percent, 100 log); rmse is the same"),
+    ("sq_rel", "our sq_rel is the benchmark's mean((p-t)^2/t^2) in %; monodepth2's is mean((p-t)^2/t) in metres, "
+               "the one the authors' kitti_eigen results hold (their eigen metric set only)"),
+    ("camera", "the authors project each line's camera (l = 2, r = 3); monodepth2 always camera 2 (the Eigen test "
+               "lines are all `l`, so the targets are the same)"),
+    ("valid pixels", "the authors also drop pixels whose prediction is not positive; monodepth2 keeps them"),
+    ("input", "the authors resize the image with PIL bilinear to 192x640; monodepth2 with PIL's antialias filter"),
+    ("point clouds", "the authors add F-Score and chamfer (Eigen's K_02 back-projection under kbr); monodepth2 has "
+                     "none"),
 )
 
 

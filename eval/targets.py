@@ -35,15 +35,18 @@ class DatasetSpec:
     crop: str = "none"  # the crop the dataset's config asks for (see ``crop_for``)
     cloud: bool = True  # False where K is nominal: the table then reports delta < 1.25 instead of F-Score
     edges: bool = False  # depth-boundary masks: the edge metrics (SYNS-Patches)
+    swap_crop: bool = True  # False where the authors' swapped crop flags could not have run (KITTI Eigen)
 
     def crop_for(self, protocol: str) -> str:
         """The crop scoring applies by default under ``protocol``.
 
         The authors' evaluator swaps its two crop flags (``src/core/evaluator.py`` ``get_mask``: the Eigen flag
         applies the NYUD mask and the NYUD flag the Eigen mask), so under ``kbr`` a dataset configured with
-        one crop is scored with the other; ``corrected`` applies the crop the config names.
+        one crop is scored with the other; ``corrected`` applies the crop the config names. KITTI Eigen keeps its
+        Garg crop under ``kbr`` too (``swap_crop`` False): the swapped flag would apply the NYUD mask, whose 480x640
+        assertion stops their evaluator on KITTI; monodepth_benchmark's evaluator and monodepth2 apply the Garg crop.
         """
-        if protocol == "kbr":
+        if protocol == "kbr" and self.swap_crop:
             return {"nyud": "eigen", "eigen": "nyud"}.get(self.crop, self.crop)
         return self.crop
 
@@ -60,6 +63,8 @@ DATASETS: dict[str, DatasetSpec] = {
     "nyud": DatasetSpec((480, 640), 100.0, crop="nyud", cloud=False),
     "tum": DatasetSpec((480, 640), 100.0, cloud=False),
     "syns_val": DatasetSpec((192, 640), 100.0, edges=True),
+    "kitti_eigen": DatasetSpec((192, 640), 80.0, crop="eigen", swap_crop=False),  # raw velodyne, Garg crop, 80 m
+    "kitti_eigen_zhou": DatasetSpec((192, 640), 100.0),
 }
 HEADLINE = ("kitti_eigen_benchmark", "mannequin", "ddad", "diode_outdoor", "sintel", "syns_test", "diode_indoors",
             "nyud", "tum")

@@ -1,4 +1,6 @@
-"""KITTI Eigen-Benchmark: the Eigen test frames that have the improved (corrected) ground truth.
+"""KITTI Eigen-Benchmark and Eigen-Zhou: test frames with the depth benchmark's improved ground truth.
+
+The raw-velodyne Eigen split is in ``eval.datasets.kitti_eigen``.
 
 Official layout (KITTI raw + the depth-prediction benchmark's ``data_depth_annotated.zip``)::
 
@@ -24,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, read_lines, read_png_depth, require
+from eval.datasets import MissingDataset, apply_limit, read_png_depth, require
 from eval.geometry import intrinsics
 from eval.targets import save_targets
 
@@ -76,6 +78,61 @@ def camera_K(calib: dict[str, np.ndarray], cam: str, protocol: str, name: str = 
     return K
 
 
+def read_split(split: Path, limit: int | None = None) -> list[tuple[str, str, str]]:
+    """The items ``(DATE/DRIVE, frame as 10 digits, image_02|image_03)`` of a KITTI split file.
+
+    Lines read ``DATE/DRIVE FRAME [l|r]`` (monodepth2's ``splits/*/test_files.txt``); blank and ``#`` lines are
+    skipped.
+
+    Raises:
+        ValueError: a malformed line (one line naming the file, the line number and the line).
+    """
+    items = []
+    for no, line in enumerate(Path(split).read_text(encoding="latin-1").splitlines(), 1):
+        row = line.split()
+        if not row or row[0].startswith("#"):
+            continue
+        cam = CAMS.get(row[2] if len(row) > 2 else "l")
+        if len(row) < 2 or not row[1].isdigit() or cam is None or "/" not in row[0]:
+            raise ValueError(f"{split}:{no}: bad line {line.strip()!r} (expected 'DATE/DRIVE FRAME [l|r]', "
+                             "e.g. '2011_09_26/2011_09_26_drive_0002_sync 0000000069 l')")
+        items.append((row[0], f"{int(row[1]):010d}", cam))
+    return apply_limit(items, limit)
+
+
+def find_split(src: Path, split: Path | None, name: str, what: str) -> Path:
+    """``split``, or ``SRC/splits/<name>/test_files.txt``; raises ``MissingDataset`` naming ``what``."""
+    split = Path(split) if split else src / "splits" / name / "test_files.txt"
+    if not split.is_file():
+        raise MissingDataset(f"{what} split file not found: {split} (pass --split test_files.txt)")
+    return split
+
+
+def _convert_annotated(src: Path, out: Path, split: Path | None, limit: int | None, depth_root: str | None,
+                       protocol: str, dataset: str, split_name: str, what: str) -> int:
+    split = find_split(src, split, split_name, what)
+    roots = [Path(depth_root)] if depth_root else []
+    roots += [src, src / "data_depth_annotated", src / "depth_benchmark"]
+    depths, Ks, images = [], [], []
+    calibs: dict[str, dict] = {}
+    for seq, frame, cam in read_split(split, limit):
+        date, drive = Path(seq).parent.name, Path(seq).name
+        if date not in calibs:
+            calibs[date] = read_calib(require(src / date / "calib_cam_to_cam.txt", "KITTI calibration"))
+        image = require(src / seq / cam / "data" / f"{frame}.png", "KITTI image")
+        gt = find_depth(roots, drive, cam, frame) or find_depth(roots, seq, cam, frame)
+        if gt is None:
+            raise MissingDataset(f"KITTI ground truth for {seq} {frame} ({cam}) not found under "
+                                 f"{', '.join(map(str, roots))} (unpack data_depth_annotated.zip)")
+        depths.append(read_png_depth(gt, 256.0))
+        Ks.append(camera_K(calibs[date], cam, protocol, str(src / date / "calib_cam_to_cam.txt")))
+        images.append(image)
+    if not depths:
+        raise MissingDataset(f"{split}: empty split")
+    save_targets(out, depths, np.stack(Ks), images=images, dataset=dataset, protocol=protocol)
+    return len(depths)
+
+
 def convert(src: Path, out: Path, split: Path | None = None, limit: int | None = None,
             depth_root: str | None = None, protocol: str = "kbr") -> int:
     """Convert the KITTI Eigen-Benchmark frames with improved ground truth into the targets NPZ ``out``.
@@ -93,34 +150,21 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
 
     Raises:
         MissingDataset: a file of the official layout is not there.
-        ValueError: a malformed split line.
+        ValueError: a malformed split line, calibration or depth PNG.
     """
-    split = Path(split) if split else src / "splits" / "eigen_benchmark" / "test_files.txt"
-    if not split.is_file():
-        raise MissingDataset(f"KITTI Eigen-Benchmark split file not found: {split} (pass --split test_files.txt)")
-    roots = [Path(depth_root)] if depth_root else []
-    roots += [src, src / "data_depth_annotated", src / "depth_benchmark"]
-    depths, Ks, images = [], [], []
-    calibs: dict[str, dict] = {}
-    for row in apply_limit(read_lines(split), limit):
-        if len(row) < 2:
-            raise ValueError(f"{split}: bad line {' '.join(row)!r} (expected 'DATE/DRIVE FRAME [l|r]')")
-        seq, frame = row[0], f"{int(row[1]):010d}"
-        cam = CAMS.get(row[2] if len(row) > 2 else "l")
-        if cam is None:
-            raise ValueError(f"{split}: bad camera {row[2]!r} in line {' '.join(row)!r}")
-        date, drive = Path(seq).parent.name, Path(seq).name
-        if date not in calibs:
-            calibs[date] = read_calib(require(src / date / "calib_cam_to_cam.txt", "KITTI calibration"))
-        image = require(src / seq / cam / "data" / f"{frame}.png", "KITTI image")
-        gt = find_depth(roots, drive, cam, frame) or find_depth(roots, seq, cam, frame)
-        if gt is None:
-            raise MissingDataset(f"KITTI ground truth for {seq} {frame} ({cam}) not found under "
-                                 f"{', '.join(map(str, roots))} (unpack data_depth_annotated.zip)")
-        depths.append(read_png_depth(gt, 256.0))
-        Ks.append(camera_K(calibs[date], cam, protocol, str(src / date / "calib_cam_to_cam.txt")))
-        images.append(image)
-    if not depths:
-        raise MissingDataset(f"{split}: empty split")
-    save_targets(out, depths, np.stack(Ks), images=images, dataset="kitti_eigen_benchmark", protocol=protocol)
-    return len(depths)
+    return _convert_annotated(src, out, split, limit, depth_root, protocol, "kitti_eigen_benchmark",
+                              "eigen_benchmark", "KITTI Eigen-Benchmark")
+
+
+def convert_zhou(src: Path, out: Path, split: Path | None = None, limit: int | None = None,
+                 depth_root: str | None = None, protocol: str = "kbr") -> int:
+    """Convert the KITTI Eigen-Zhou test frames (700) with the benchmark's improved ground truth.
+
+    The authors' export (jspenmar/monodepth_benchmark ``api/data/export_kitti_targets.py --split eigen_zhou``)
+    reads the annotated depth maps, not the raw velodyne, for every split but ``eigen``; the split file is their
+    ``api/data/splits_kitti/eigen_zhou/test_files.txt`` (same line format). Scored up to 100 m without a crop
+    (``cfg/eval/kitti_eigen_zhou.yaml``). Arguments as ``convert``; the default split is
+    ``splits/eigen_zhou/test_files.txt``.
+    """
+    return _convert_annotated(src, out, split, limit, depth_root, protocol, "kitti_eigen_zhou", "eigen_zhou",
+                              "KITTI Eigen-Zhou")

@@ -1,0 +1,120 @@
+"""KITTI Eigen (raw velodyne) and Eigen-Zhou on a tiny KITTI raw tree built here: calibration, a scan, images."""
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from eval.datasets import convert
+from eval.targets import DATASETS, load_targets
+from tests.helpers import write_png16, write_rgb
+
+HW = (20, 40)
+F, CX, CY, LEVER = 50.0, 19.5, 9.5, 0.27  # P_rect_02; the velodyne sits LEVER m behind the camera
+DATE, DRIVE, FRAME = "2011_09_26", "2011_09_26_drive_0002_sync", 69
+
+
+def kbr_cli(*args):
+    from kbr import app
+
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    return result.exit_code, result.output
+
+
+def velo_point(col: int, row: int, x: float) -> tuple[float, float, float, float]:
+    """A velodyne point (forward x) that lands on pixel (col, row) after KITTI's ``round(.) - 1``."""
+    z = x - LEVER  # camera depth
+    return x, -(col + 1 - CX) * z / F, -(row + 1 - CY) * z / F, 0.5
+
+
+# (col, row, velodyne x): a lone point; two points on one pixel (far first); the last column of row 3 and the first
+# of row 4, which share monodepth2's index y*(W-1)+x-1; a point behind the velodyne and one outside the image
+POINTS = [(5, 12, 10.0), (8, 15, 30.0), (8, 15, 20.0), (39, 3, 7.0), (0, 4, 9.0), (6, 6, -4.0), (45, 2, 10.0)]
+
+
+def write_raw(src, points=POINTS):
+    (src / DATE).mkdir(parents=True, exist_ok=True)
+    (src / DATE / "calib_cam_to_cam.txt").write_text(
+        "calib_time: 09-Jan-2012 13:57:47\nS_rect_02: 4.000000e+01 2.000000e+01\n"
+        "K_02: 6.0e+01 0.0 2.1e+01 0.0 6.1e+01 1.1e+01 0.0 0.0 1.0\n"
+        "R_rect_00: 1 0 0 0 1 0 0 0 1\n"
+        f"P_rect_02: {F} 0 {CX} 0 0 {F} {CY} 0 0 0 1 0\n")
+    # velodyne (x forward, y left, z up) -> camera (x right, y down, z forward)
+    (src / DATE / "calib_velo_to_cam.txt").write_text(
+        f"calib_time: 15-Mar-2012 11:37:16\nR: 0 -1 0 0 0 -1 1 0 0\nT: 0 0 {-LEVER}\n")
+    seq = src / DATE / DRIVE
+    write_rgb(seq / "image_02" / "data" / f"{FRAME:010d}.png", HW)
+    (seq / "velodyne_points" / "data").mkdir(parents=True, exist_ok=True)
+    np.array([velo_point(*p) for p in points], dtype=np.float32).tofile(
+        seq / "velodyne_points" / "data" / f"{FRAME:010d}.bin")
+    split = src / "splits" / "eigen" / "test_files.txt"
+    split.parent.mkdir(parents=True, exist_ok=True)
+    split.write_text(f"{DATE}/{DRIVE} {FRAME:010d} l\n")
+    return split
+
+
+def test_kitti_eigen_projects_the_velodyne(tmp_path):
+    src = tmp_path / "kitti_raw"
+    write_raw(src)
+    assert convert("kitti_eigen", src, tmp_path / "kbr.npz") == 1
+    k = load_targets(tmp_path / "kbr.npz")
+    assert k.dataset == "kitti_eigen" and k.protocol == "kbr" and k.depth.shape == (1, *HW)
+    kbr = k.depth[0]
+    # kbr: the velodyne's forward distance; the nearer of two points on one pixel; the quirky index groups
+    # (col 39, row 3) with (col 0, row 4): the group's nearest (7.0) goes to its first point's pixel, the other
+    # pixel keeps its own point
+    assert kbr[12, 5] == pytest.approx(10.0) and kbr[15, 8] == pytest.approx(20.0)
+    assert kbr[3, 39] == pytest.approx(7.0) and kbr[4, 0] == pytest.approx(9.0)
+    assert np.count_nonzero(kbr) == 4  # behind the velodyne and outside the image: dropped
+    assert k.K[0, 0, 0] == pytest.approx(60.0) and k.K[0, 1, 2] == pytest.approx(11.0)  # K_02, as the authors
+    convert("kitti_eigen", src, tmp_path / "fixed.npz", protocol="corrected")
+    c = load_targets(tmp_path / "fixed.npz")
+    assert c.protocol == "corrected" and c.K[0, 0, 0] == pytest.approx(F)  # P_rect_02
+    fixed = c.depth[0]  # the camera's z, nearest return per pixel
+    assert fixed[12, 5] == pytest.approx(10.0 - LEVER) and fixed[15, 8] == pytest.approx(20.0 - LEVER)
+    assert fixed[3, 39] == pytest.approx(7.0 - LEVER) and fixed[4, 0] == pytest.approx(9.0 - LEVER)
+    # a far point after the near one at the group's first pixel: kbr still writes the group's nearest there
+    write_raw(src, [(39, 3, 7.0), (0, 4, 5.0), (39, 3, 12.0)])
+    convert("kitti_eigen", src, tmp_path / "k2.npz")
+    d = load_targets(tmp_path / "k2.npz").depth[0]
+    assert d[3, 39] == pytest.approx(5.0) and d[4, 0] == pytest.approx(5.0)
+
+
+def test_kitti_eigen_is_scored_with_the_garg_crop_and_80m():
+    spec = DATASETS["kitti_eigen"]
+    assert spec.max_depth == 80.0 and spec.crop_for("kbr") == "eigen" and spec.crop_for("corrected") == "eigen"
+    assert DATASETS["kitti_eigen_zhou"].max_depth == 100.0 and DATASETS["kitti_eigen_zhou"].crop_for("kbr") == "none"
+    assert DATASETS["nyud"].crop_for("kbr") == "eigen"  # the authors' swapped flags, elsewhere
+
+
+def test_kitti_eigen_zhou_reads_the_improved_depth(tmp_path):
+    src = tmp_path / "kitti_raw"
+    write_raw(src)
+    gt = np.zeros(HW, np.float32)
+    gt[4:9, 3:30] = 12.5
+    write_png16(src / "val" / DRIVE / "proj_depth" / "groundtruth" / "image_02" / f"{FRAME:010d}.png", gt, 256)
+    split = src / "splits" / "eigen_zhou" / "test_files.txt"
+    split.parent.mkdir(parents=True)
+    split.write_text(f"{DATE}/{DRIVE} {FRAME} l\n")
+    code, out = kbr_cli("eval", "convert", "kitti_eigen_zhou", src, "--out", tmp_path / "zhou.npz")
+    assert code == 0, out
+    t = load_targets(tmp_path / "zhou.npz")
+    assert t.dataset == "kitti_eigen_zhou" and np.array_equal(t.depth[0], gt)
+
+
+def test_bad_kitti_inputs_are_one_line_naming_the_file(tmp_path):
+    src = tmp_path / "kitti_raw"
+    split = write_raw(src)
+    split.write_text(f"{DATE}/{DRIVE} {FRAME:010d} l\n{DATE}/{DRIVE} 00x69 l\n")
+    code, out = kbr_cli("eval", "convert", "kitti_eigen", src, "--out", tmp_path / "x.npz")
+    assert code == 2 and f"{split}:2: bad line" in out and "Traceback" not in out
+    split.write_text(f"{DATE}/{DRIVE} {FRAME:010d} l\n")
+    scan = src / DATE / DRIVE / "velodyne_points" / "data" / f"{FRAME:010d}.bin"
+    scan.write_bytes(b"\0" * 10)
+    code, out = kbr_cli("eval", "convert", "kitti_eigen", src, "--out", tmp_path / "x.npz")
+    assert code == 2 and str(scan) in out and "not a KITTI velodyne scan" in out
+    # a corrupt ground-truth PNG (Eigen-benchmark; TUM reads its PNGs the same way)
+    png = src / "train" / DRIVE / "proj_depth" / "groundtruth" / "image_02" / f"{FRAME:010d}.png"
+    png.parent.mkdir(parents=True)
+    png.write_bytes(b"not a png")
+    code, out = kbr_cli("eval", "convert", "kitti_eigen_benchmark", src, "--split", split, "--out", tmp_path / "b.npz")
+    assert code == 2 and str(png) in out and "not a readable depth PNG" in out and len(out.strip().splitlines()) == 1
