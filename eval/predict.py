@@ -253,10 +253,9 @@ def load_preds(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such predictions file")
-    with np.load(path, allow_pickle=False) as z:
-        if "pred" not in z:
-            raise ValueError(f"{path}: a predictions NPZ needs 'pred' (has {sorted(z.files)})")
-        pred = z["pred"].astype(np.float32)
+    from eval.targets import read_npz_array
+
+    pred = read_npz_array(path, "pred", "predictions NPZ").astype(np.float32)
     if pred.ndim != 3:
         raise ValueError(f"{path}: pred must be (N, H, W), got {pred.shape}")
     return pred

@@ -168,12 +168,13 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
 
     Raises:
         FileNotFoundError: a missing predictions or targets file.
-        ValueError: malformed inputs or options, or targets converted under the other protocol.
+        ValueError: malformed inputs or options, targets converted under the other protocol, or no image with a
+            valid pixel (``eval.score.NothingScored``: the message names the predictions file).
     """
     from eval.align import parse_align
     from eval.predict import load_preds
     from eval.protocol import check_protocol
-    from eval.score import ScoreConfig, score
+    from eval.score import NothingScored, ScoreConfig, score
     from eval.targets import load_targets
 
     check_protocol(protocol)
@@ -196,7 +197,10 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
     bar, update = _progress(len(t), "score")
     done = iter(range(1, len(t) + 1))
     with bar:
-        result = score(p, t, cfg, progress=lambda _: update(next(done)), jobs=jobs)
+        try:
+            result = score(p, t, cfg, progress=lambda _: update(next(done)), jobs=jobs)
+        except NothingScored as e:
+            raise NothingScored(f"{preds}: {e} against {targets}") from None
     result = {"dataset": t.dataset or Path(targets).stem, "model": model, "preds": str(preds),
               "targets": str(targets), **{k: v for k, v in result.items() if k != "dataset"}}
     if out is not None:

@@ -32,6 +32,10 @@ class EvalWarning(UserWarning):
     """Images skipped (no valid pixels) or alignment fits that were degenerate."""
 
 
+class NothingScored(ValueError):
+    """No image had a valid pixel: there is no mean to report (``kbr eval score`` exits 2)."""
+
+
 @dataclass(frozen=True)
 class ScoreConfig:
     """How to score.
@@ -247,6 +251,9 @@ def score(preds: np.ndarray, targets: Targets, cfg: ScoreConfig, progress=None, 
         point-cloud stride any image used: ``config.cloud_stride`` unless the point cap raised it; None without
         point-cloud metrics), ``config``, ``units``, ``per_image`` (each with its ``cloud_stride``), ``seconds``.
 
+    Raises:
+        NothingScored: no image has a valid pixel (e.g. all-NaN predictions).
+
     Warns:
         EvalWarning: when images are skipped for lack of valid pixels, a fit was degenerate, or the point cap
         raised the point-cloud stride of some images.
@@ -299,6 +306,11 @@ def score(preds: np.ndarray, targets: Targets, cfg: ScoreConfig, progress=None, 
                       f"(the cap is cloud_max_points, --cloud-max-points): {[it.index for it in capped][:20]}",
                       EvalWarning, stacklevel=2)
     scored = [it for it in items if it.status != "empty"]
+    if not scored:
+        nonfinite = int(sum(not np.isfinite(p).any() for p in preds))
+        why = (f"{nonfinite} of {len(preds)} predictions are entirely NaN/inf" if nonfinite else
+               f"e.g. image {skipped[0]['index']}: {skipped[0]['reason']}" if skipped else "no images")
+        raise NothingScored(f"no image could be scored ({len(items)} of {len(items)} without a valid pixel; {why})")
     strides = [it.cloud_stride for it in scored if it.cloud_stride is not None]
     keys = list(dict.fromkeys(k for it in scored for k in it.metrics))
     mean = {k: float(np.mean([it.metrics[k] for it in scored if k in it.metrics])) for k in keys}

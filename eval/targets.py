@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from zipfile import BadZipFile
 
 import numpy as np
 
@@ -220,6 +221,30 @@ def promote_K(K: np.ndarray, n: int, name: str = "targets") -> np.ndarray:
     return pad_K(K.astype(np.float32))
 
 
+def read_npz_array(path: Path, key: str | None, what: str) -> np.ndarray | None:
+    """Array ``key`` of an NPZ file (``key`` None: only check that it is one, and return None).
+
+    Raises:
+        ValueError: garbage, a bare ``.npy``, pickled arrays or no ``key``: one line naming the file (``what``).
+    """
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, EOFError, ValueError, BadZipFile) as e:  # numpy takes what it cannot parse for a pickle
+        why = "not a zip archive" if "pickle" in str(e) else (str(e).splitlines()[0] if str(e) else type(e).__name__)
+        raise ValueError(f"{path}: not a {what} ({why})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: not a {what} (a bare .npy array, not an NPZ archive with {key!r})")
+    with z:
+        if key is None:
+            return None
+        if key not in z.files:
+            raise ValueError(f"{path}: a {what} needs {key!r} (has {sorted(z.files)})")
+        try:
+            return z[key]
+        except (OSError, EOFError, ValueError, BadZipFile) as e:
+            raise ValueError(f"{path}: {key!r} cannot be read ({str(e).splitlines()[0]})") from None
+
+
 def load_targets(path: Path) -> Targets:
     """Read and validate a targets NPZ; image paths are resolved against the NPZ's folder.
 
@@ -228,6 +253,14 @@ def load_targets(path: Path) -> Targets:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such targets file")
+    read_npz_array(path, None, "targets NPZ")  # garbage or a bare array: one line naming the file
+    try:
+        return _load_targets(path)
+    except (OSError, EOFError, BadZipFile) as e:
+        raise ValueError(f"{path}: a corrupt targets NPZ ({str(e).splitlines()[0] if str(e) else e!r})") from None
+
+
+def _load_targets(path: Path) -> Targets:
     with np.load(path, allow_pickle=False) as z:
         if "depth" not in z or "K" not in z:
             raise ValueError(f"{path}: a targets NPZ needs 'depth' and 'K' (has {sorted(z.files)})")

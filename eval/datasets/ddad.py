@@ -22,12 +22,11 @@ The projection follows the protocol. ``kbr`` renders as DGP's ``generate_depth_m
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, require
+from eval.datasets import MissingDataset, read_json, read_npy, require
 from eval.geometry import intrinsics
 from eval.targets import save_targets
 
@@ -114,14 +113,14 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
     root = src / "ddad_train_val" if (src / "ddad_train_val").is_dir() else src
     index = Path(split) if split else root / "ddad.json"
     require(index, "DDAD ddad.json")
-    splits = json.loads(index.read_text()).get("scene_splits", {})
+    splits = read_json(index).get("scene_splits", {})
     if SPLITS.get(mode, mode) not in splits:
         raise MissingDataset(f"{index}: no scene split {mode!r} (has {sorted(splits)})")
     scene_files = splits[SPLITS.get(mode, mode)].get("filenames", [])
     depths, Ks, images = [], [], []
     for rel in scene_files:
         scene_path = require(index.parent / rel, "DDAD scene JSON")
-        scene = json.loads(scene_path.read_text())
+        scene = read_json(scene_path)
         data = {d["key"]: d for d in scene.get("data", [])}
         calibs: dict[str, dict] = {}
         for sample in scene.get("samples", []):
@@ -139,8 +138,8 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
                 continue
             ckey = sample.get("calibration_key")
             if ckey not in calibs:
-                calibs[ckey] = json.loads(require(scene_path.parent / "calibration" / f"{ckey}.json",
-                                                  "DDAD calibration").read_text())
+                calibs[ckey] = read_json(require(scene_path.parent / "calibration" / f"{ckey}.json",
+                                                  "DDAD calibration"))
             calib = calibs[ckey]
             names = [n.lower() for n in calib.get("names", [])]
             if camera.lower() not in names:
@@ -157,8 +156,8 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
             else:
                 with Image.open(image) as im:
                     hw = (im.height, im.width)
-            with np.load(require(scene_path.parent / pc["filename"], "DDAD point cloud")) as z:
-                pts = np.asarray(z["data"], dtype=np.float64)[:, :3]
+            pts = read_npy(require(scene_path.parent / pc["filename"], "DDAD point cloud"), "data")
+            pts = np.asarray(pts, dtype=np.float64)[:, :3]
             if "pose" in img and "pose" in pc:
                 T = np.linalg.inv(pose_matrix(img["pose"])) @ pose_matrix(pc["pose"])
             else:

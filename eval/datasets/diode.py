@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, require
+from eval.datasets import MissingDataset, apply_limit, read_npy, require
 from eval.geometry import intrinsics
 from eval.targets import save_targets
 
@@ -64,8 +64,8 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
     for f in files:
         stem = f.name.removesuffix("_depth.npy")
         image = require(f.with_name(stem + ".png"), "DIODE image")
-        mask = np.load(require(f.with_name(stem + "_depth_mask.npy"), "DIODE depth mask")).astype(bool)
-        depth = np.load(f).astype(np.float32).squeeze()
+        mask = read_npy(require(f.with_name(stem + "_depth_mask.npy"), "DIODE depth mask")).astype(bool)
+        depth = read_npy(f).astype(np.float32).squeeze()
         if depth.shape != mask.shape:
             raise ValueError(f"{f}: depth {depth.shape} and mask {mask.shape} differ")
         depths.append(depth * mask)

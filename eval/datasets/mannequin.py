@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, read_lines, require
+from eval.datasets import MissingDataset, apply_limit, read_lines, read_npy, require
 from eval.geometry import intrinsics, resize_K
 from eval.targets import save_targets
 
@@ -92,7 +92,7 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
             calibs[seq] = read_calibration(require(root / seq / "calibration.txt", "Mannequin calibration"))
         if stem not in calibs[seq]:
             raise ValueError(f"{root / seq / 'calibration.txt'}: no frame {stem}")
-        depth = np.load(require(root / seq / f"{stem}.npy", "Mannequin depth")).astype(np.float32).squeeze()
+        depth = read_npy(require(root / seq / f"{stem}.npy", "Mannequin depth")).astype(np.float32).squeeze()
         image = next((root / seq / f"{stem}{s}" for s in (".jpg", ".png") if (root / seq / f"{stem}{s}").is_file()),
                      None)
         if image is None:

@@ -96,6 +96,19 @@ def read_test_indices(path: Path) -> np.ndarray:
     return idx.astype(np.int64)
 
 
+def _readable(read, path: Path, *args):
+    """``read(path, *args)``, with a corrupt or foreign MATLAB file as one ``ValueError`` naming ``path``."""
+    from scipy.io.matlab import MatReadError
+
+    try:
+        return read(path, *args)
+    except MissingDataset:
+        raise
+    except (MatReadError, OSError, KeyError, TypeError, ValueError) as e:  # h5py raises OSError and KeyError
+        what = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"{path}: not a readable NYUD-v2 MATLAB file ({what})") from None
+
+
 def convert(src: Path, out: Path, split: Path | None = None, limit: int | None = None, protocol: str = "kbr") -> int:
     """Convert the NYU Depth v2 labelled test images into the targets NPZ ``out`` (images as PNGs beside it).
 
@@ -111,6 +124,7 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
 
     Raises:
         MissingDataset: a file of the official layout is not there.
+        ValueError: a corrupt ``.mat`` file (naming it).
     """
     from PIL import Image
 
@@ -118,10 +132,10 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
     require(mat, "NYUD-v2 labelled .mat")
     split = Path(split) if split else mat.with_name("splits.mat")
     require(split, "NYUD-v2 splits.mat")
-    idx = apply_limit(list(test_frames(read_test_indices(split), protocol)), limit)
+    idx = apply_limit(list(test_frames(_readable(read_test_indices, split), protocol)), limit)
     if not idx:
         raise MissingDataset(f"{split}: empty test split")
-    images, depths, frames = read_labelled(mat, np.asarray(idx))
+    images, depths, frames = _readable(read_labelled, mat, np.asarray(idx))
     img_dir = out.with_name(out.stem + "_images")
     img_dir.mkdir(parents=True, exist_ok=True)
     paths = []
