@@ -53,16 +53,15 @@ def write_frames(root: Path, n: int = 60, size: tuple[int, int] = (1280, 720)) -
     return root / "bench"
 
 
-def data_wait(cfg: dict, data: Path, bs: int, workers: int, dev, model, opt, steps: int) -> float:
+def data_wait(cfg, data: Path, bs: int, workers: int, dev, model, opt, steps: int) -> float:
     """The share of wall time a training loop spends waiting for the loader (photometric on the device)."""
     import torch
 
     from train.augment import apply_batch
-    from train.loader import build_loader
-    from train.trainer import aug_config, build_datasets
+    from train.loader import build_datasets, build_loader
 
     sets = build_datasets(cfg, [data], defer_photometric=True)
-    loader = build_loader(sets, [bs * (steps + 1)], bs, workers, aug_config(cfg))
+    loader = build_loader(sets, [bs * (steps + 1)], bs, workers)
     it = iter(loader)
     wait = total = 0.0
     for i in range(steps + 1):
@@ -102,27 +101,25 @@ def main() -> None:
 
     from train.augment import apply_batch
     from train.config import load_config
-    from train.loader import build_loader
+    from train.loader import build_datasets, build_loader
     from train.objective import KBRModel
-    from train.trainer import aug_config, build_datasets
 
-    cfg = load_config(args.config, args.set)
-    cfg["model"]["depth"]["pretrained"] = cfg["model"]["pose"]["pretrained"] = False  # no hub here
-    d = cfg["data"]
+    sets_ = [*args.set, "model.depth.pretrained=false", "model.pose.pretrained=false"]  # no hub here
     if args.batch_size:
-        d["batch_size"] = args.batch_size
-    workers = d.get("workers", 4) if args.workers is None else args.workers
-    bs = d["batch_size"]
+        sets_.append(f"data.batch_size={args.batch_size}")
+    cfg = load_config(args.config, sets_)
+    workers = cfg.data.workers if args.workers is None else args.workers
+    bs = cfg.data.batch_size
     steps = args.steps or (10 if args.config == "tiny" else 2)
     n_batches = args.batches or 3 * max(workers, 1) + 4
     tmp = tempfile.TemporaryDirectory()  # the frames stay until the end: the data-wait loop reads them too
     data = write_frames(Path(tmp.name))
-    d["n_per_epoch"] = {"default": bs * (n_batches + 2 * max(workers, 1) + 2)}
+    n_per = bs * (n_batches + 2 * max(workers, 1) + 2)
+    cfg = cfg.replace("data", n_per_epoch={"default": n_per})
 
     def loader_rate(draft: bool, defer: bool) -> tuple[float, dict]:
-        d["jpeg_draft"] = draft
-        sets = build_datasets(cfg, [data], defer_photometric=defer)
-        loader = build_loader(sets, [d["n_per_epoch"]["default"]], bs, workers, aug_config(cfg))
+        sets = build_datasets(cfg.replace("data", jpeg_draft=draft), [data], defer_photometric=defer)
+        loader = build_loader(sets, [n_per], bs, workers)
         it = iter(loader)
         first = next(it)  # worker start-up is not throughput
         t = time.perf_counter()
@@ -148,9 +145,9 @@ def main() -> None:
     if dev.type == "cuda":
         torch.cuda.synchronize()
     apply_s = (time.perf_counter() - t) / 5
-    model = KBRModel(cfg).to(dev).train()
+    model = KBRModel(cfg.model, cfg.loss).to(dev).train()
     if dev.type == "cuda":
-        torch.set_float32_matmul_precision(cfg["train"].get("matmul", "high"))  # as train.trainer.build_run
+        torch.set_float32_matmul_precision(cfg.train.matmul)  # as train.state.build_run
         torch.backends.cudnn.benchmark = True
         if args.amp == "bf16":
             model.autocast = lambda: torch.autocast("cuda", dtype=torch.bfloat16)

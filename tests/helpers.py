@@ -215,7 +215,7 @@ def make_dataset(root: Path, name: str, *, videos: int = 2, segments: int = 2, p
     return root / name
 
 
-def tiny_cfg(**over) -> dict:
+def tiny_cfg(**over):
     """The ``tiny`` config shrunk for unit tests: batch 2, 8 images an epoch, no workers."""
     from train.config import load_config
 

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from train.augment import AugConfig
 from train.checks import check_shape
+from train.config import AugConfig
 from train.geometry import crop_intrinsics, scale_intrinsics
 
 # (w, h): 5 portrait, 1 square and 10 landscape ratios of KBR's AR-Aug.

@@ -1,6 +1,7 @@
-"""Photometric augmentations: colour jitter, photometric RandAugment and CutOut, and ``AugConfig``.
+"""Photometric augmentations: colour jitter, photometric RandAugment and CutOut.
 
-The batch-level aspect-ratio augmentation (AR-Aug) is ``train.araug``; ``AugConfig`` holds the switches of both.
+The batch-level aspect-ratio augmentation (AR-Aug) is ``train.araug``; ``AugConfig`` (``train.sections``) holds the
+switches of both.
 
 Photometric ops take the stacked views of one sample, (N, 3, H, W) in [0, 1], so the target and its supports
 get the same parameters; all randomness comes from a ``numpy.random.Generator`` passed in, so a sample is a
@@ -11,7 +12,6 @@ views; only flips and AR-Aug (geometric) touch those, and they update K.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -24,42 +24,10 @@ from kornia.enhance import (
 )
 
 from train.checks import check_shape
+from train.config import AugConfig
 
 RANDAUG_OPS = ("identity", "autocontrast", "equalize", "sharpness", "brightness", "color", "contrast")
 FILL_MODES = ("white", "black", "grey", "colour", "noise")
-
-
-@dataclass(frozen=True)
-class AugConfig:
-    """Probabilities and ranges (KBR defaults); a probability of 0 switches an augmentation off."""
-
-    flip: float = 0.5
-    jitter: float = 0.5
-    brightness: tuple[float, float] = (0.8, 1.2)
-    contrast: tuple[float, float] = (0.8, 1.2)
-    saturation: tuple[float, float] = (0.8, 1.2)
-    hue: tuple[float, float] = (-0.1, 0.1)  # fraction of a turn
-    randaug: float = 0.3
-    randaug_ops: int = 3
-    cutout: float = 0.3
-    cutout_frac: tuple[float, float] = (0.1, 0.5)  # box side as a fraction of the image side
-    araug: float = 0.7
-    araug_scale: tuple[float, float] = (0.5, 1.0)  # crop_min, crop_max of the authors' aspect_ratio_aug
-    araug_ref: tuple[int, int] | None = None  # reference shape of the resize (None: the dataset's network size)
-    araug_eps: float = 0.8  # a crop is resized to at most this share of the reference's pixels
-    araug_skip: str = "ref"  # batches not cropped: "ref" (fit to the reference's pixels) or "size" (network size)
-    photometric_on: str = "auto"  # where jitter/RandAugment/CutOut run: "loader", "device", "auto" (device on CUDA)
-
-    @classmethod
-    def from_dict(cls, section: dict) -> AugConfig:
-        """The ``aug`` section of a resolved config (lists become tuples; unknown keys are ignored)."""
-        known = cls.__dataclass_fields__
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in section.items() if k in known})
-
-    @classmethod
-    def off(cls) -> AugConfig:
-        """Every augmentation switched off (validation)."""
-        return cls(flip=0, jitter=0, randaug=0, cutout=0, araug=0, araug_skip="size")
 
 
 def _check_views(x: torch.Tensor) -> None:

@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from train.config import DepthConfig, parse_config
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DEPTH_PREFIX = "nets.depth."
@@ -208,12 +210,12 @@ def build_lightning_depth_net(ck: dict, path: str | Path = "checkpoint"):
     Raises:
         ValueError: an unsupported net, or weights that do not fit the rebuilt net (the error names the keys).
     """
-    from train.models import build_depth_net
+    from train.models.factory import build_depth_net
 
     if not isinstance(ck, dict) or "state_dict" not in ck:
         raise ValueError(f"{path}: not a Lightning checkpoint (no state_dict)")
     cfg = lightning_depth_config(ck, path)
-    ours = {"encoder": str(cfg["enc_name"]), "decoder": "dispnet", "pretrained": False}
+    ours = DepthConfig(encoder=str(cfg["enc_name"]), decoder="dispnet", pretrained=False)
     net = build_depth_net(ours, pretrained=False)
     if len(net.decoder.strides) != N_LEVELS:
         raise ValueError(f"{path}: encoder {cfg['enc_name']!r} has strides {net.decoder.reductions}; the authors' "
@@ -267,8 +269,8 @@ def depth_state_for_init(path: str | Path) -> tuple[dict[str, torch.Tensor], dic
     """
     ck = load_checkpoint(path)
     if isinstance(ck, dict) and "kbr_format" in ck:
-        depth = ck["config"]["model"]["depth"]
-        return ck["model"]["depth"], {"encoder": depth["encoder"], "decoder": depth.get("decoder", "dispnet")}, "kbr"
+        depth = parse_config(ck["config"], f"{path}: its config").model.depth
+        return ck["model"]["depth"], {"encoder": depth.encoder, "decoder": depth.decoder}, "kbr"
     if isinstance(ck, dict) and "state_dict" in ck and "hyper_parameters" in ck:
         cfg = lightning_depth_config(ck, path)
         state = lightning_to_ours(ck["state_dict"], _out_scales(cfg))
@@ -276,7 +278,7 @@ def depth_state_for_init(path: str | Path) -> tuple[dict[str, torch.Tensor], dic
     raise ValueError(f"{path}: neither a kbr train checkpoint nor the authors' Lightning checkpoint")
 
 
-def init_depth_weights(net: torch.nn.Module, path: str | Path, depth_cfg: dict) -> str:
+def init_depth_weights(net: torch.nn.Module, path: str | Path, depth_cfg: DepthConfig) -> str:
     """Start a depth net from a checkpoint's depth-net weights (``kbr train fit --init``).
 
     Only the depth net's weights are taken: the pose net, the optimizer, the schedule and the step counters
@@ -295,7 +297,7 @@ def init_depth_weights(net: torch.nn.Module, path: str | Path, depth_cfg: dict) 
         ValueError: an unreadable or unsafe file, another architecture, or weights that do not fit.
     """
     state, arch, kind = depth_state_for_init(path)
-    want = {"encoder": depth_cfg.get("encoder"), "decoder": depth_cfg.get("decoder", "dispnet")}
+    want = {"encoder": depth_cfg.encoder, "decoder": depth_cfg.decoder}
     if want != arch:
         raise ValueError(f"--init {path}: its depth net is {arch['encoder']} + {arch['decoder']}, the config's "
                          f"model.depth is {want['encoder']} + {want['decoder']} (set model.depth.encoder/decoder)")

@@ -39,7 +39,8 @@ class DataError(ValueError):
     """A curated dataset that cannot be trained on (missing index, no usable targets, no intrinsics)."""
 
 
-def _lookup(table: dict, name: str, category: str | None = None) -> object:
+def lookup(table: dict, name: str, category: str | None = None) -> object:
+    """A per-dataset table's value for a dataset: by category, then name, then name prefix, then ``default``."""
     for key in (category, name):
         if key is not None and key in table:
             return table[key]
@@ -165,7 +166,7 @@ class SupportDataset(torch.utils.data.Dataset):
         order = np.argsort(key, kind="stable")
         self.key = key[order]
         self.cols = {c: v[order] for c, v in cols.items()}
-        self.kmax = np.array([int(_lookup(spec.k_max, spec.name, c)) for c in self.cols["category"]])
+        self.kmax = np.array([int(lookup(spec.k_max, spec.name, c)) for c in self.cols["category"]])
         self.has_K = ~np.isnan(np.array([np.nan if v is None else v for v in self.cols["fx"]], dtype=np.float64))
         hw, count = np.unique(np.stack([self.cols["height"], self.cols["width"]], 1).astype(np.int64), axis=0,
                               return_counts=True)

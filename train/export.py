@@ -46,7 +46,7 @@ class DisparityModel(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Full-resolution scaled disparity of images ``x`` (B, 3, H, W) in [0, 1]: (B, 1, H, W)."""
-        from train.models import disp_to_depth
+        from train.models.depth import disp_to_depth
 
         disp = self.depth_net(x)[0]
         return disp_to_depth(disp, self.depth_net.min_depth, self.depth_net.max_depth)[0]
@@ -66,12 +66,13 @@ def load_depth_net(path: str | Path, device: str = "cpu") -> DisparityModel:
         ValueError: not a ``train`` checkpoint.
     """
     from train.checkpoints import load_checkpoint, load_depth_state
-    from train.models import build_depth_net
+    from train.config import parse_config
+    from train.models.factory import build_depth_net
 
     ck = load_checkpoint(path)
     if not isinstance(ck, dict) or "kbr_format" not in ck:
         raise ValueError(f"{path}: not a kbr train checkpoint")
-    net = build_depth_net(ck["config"]["model"]["depth"], pretrained=False)
+    net = build_depth_net(parse_config(ck["config"], f"{path}: its config").model.depth, pretrained=False)
     load_depth_state(net, ck["model"]["depth"], path)
     return DisparityModel(net).to(device).eval()
 

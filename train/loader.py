@@ -1,4 +1,4 @@
-"""Batches from several curated datasets: mixing, the per-epoch batch sampler, collation, the DataLoader.
+"""The datasets of a config and their batches: building, mixing, sampling, collation, the DataLoader.
 
 :class:`MixedBatchSampler` draws every epoch's keys ``(dataset, target, seed, batch_seed)`` from ``(seed, epoch)``,
 so a run resumed mid-epoch sees exactly the batches it would have seen; each batch comes from one dataset and
@@ -8,12 +8,13 @@ shares one batch seed (one AR-Aug plan, so one image size). The samples themselv
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from train.augment import AugConfig
-from train.data import DataError, SupportDataset
+from train.config import AugConfig, Config
+from train.data import N_PER_EPOCH, DataError, DatasetSpec, SupportDataset, lookup
 
 
 class MixedDataset(torch.utils.data.Dataset):
@@ -111,14 +112,48 @@ def _worker_init(_: int) -> None:
 
 
 def build_loader(datasets: Sequence[SupportDataset], n_per_epoch: Sequence[int], batch_size: int, workers: int,
-                 aug: AugConfig, seed: int = 0, rank: int = 0, world_size: int = 1,
+                 seed: int = 0, rank: int = 0, world_size: int = 1,
                  pin_memory: bool = False) -> torch.utils.data.DataLoader:
     """A DataLoader over :class:`MixedDataset` with :class:`MixedBatchSampler` and :func:`collate`.
 
-    ``aug`` is unused (each dataset applies its own ``AugConfig``); it stays for callers.
+    Each dataset applies its own augmentations (``SupportDataset``'s ``AugConfig``).
     """
     sampler = MixedBatchSampler([len(d) for d in datasets], n_per_epoch, batch_size, seed, rank, world_size)
     return torch.utils.data.DataLoader(
         MixedDataset(datasets), batch_sampler=sampler, num_workers=workers,
         collate_fn=collate, pin_memory=pin_memory, worker_init_fn=_worker_init,
         persistent_workers=False, prefetch_factor=4 if workers > 0 else None)
+
+
+def dataset_specs(cfg: Config, data: Sequence[str | Path]) -> list[DatasetSpec]:
+    """One :class:`DatasetSpec` per ``--data`` path: its size, images per epoch and support gaps (``data``)."""
+    d = cfg.data
+    specs = []
+    for path in data:
+        path = Path(path)
+        size = tuple(lookup({**d.sizes, "default": d.size}, path.name))  # by name, then prefix (kitti_raw: kitti)
+        n = int(lookup({**N_PER_EPOCH, **d.n_per_epoch}, path.name))
+        specs.append(DatasetSpec(path, size=size, n_per_epoch=n, k_max={**{"default": 5}, **d.k_max},
+                                 draft=d.jpeg_draft))
+    return specs
+
+
+def build_datasets(cfg: Config, data: Sequence[str | Path], split: str = "train",
+                   defer_photometric: bool = False) -> list[SupportDataset]:
+    """One :class:`SupportDataset` per ``--data`` path (val: k = 1, no augmentation; absent splits dropped).
+
+    ``defer_photometric`` (train only): the samples carry their photometric draws for the training device.
+    """
+    d = cfg.data
+    learn_K = cfg.model.pose.learn_K
+    out = []
+    for spec in dataset_specs(cfg, data):
+        if split == "train":
+            out.append(SupportDataset(spec, "train", cfg.aug, fixed_supp=d.fixed_supp, require_K=not learn_K,
+                                      max_retries=d.max_retries, defer_photometric=defer_photometric))
+        else:
+            try:
+                out.append(SupportDataset(spec, split, AugConfig.off(), fixed_supp=True, require_K=not learn_K))
+            except DataError:
+                continue
+    return out

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import torch
 
 from train.checks import check_shape
-from train.models import disp_to_depth
+from train.models.depth import disp_to_depth
 
 MIN_SPREAD = 0.01
 MAX_MASKED = 0.8

@@ -16,14 +16,21 @@ import torch.nn.functional as F
 from train.config import DepthConfig, LossConfig, ModelConfig, PoseConfig
 from train.geometry import invert_pose, warp
 from train.losses import min_reprojection, photometric_error, resize_like, smoothness
-from train.models import build_depth_net, build_pose_net, disp_to_depth
+from train.models.depth import disp_to_depth
+from train.models.factory import build_depth_net, build_pose_net
+from train.sections import default_of
 
 
 def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, aug: torch.Tensor,
-                 K: torch.Tensor | None, *, learn_K: bool = PoseConfig.learn_K, fwd_pose: bool = PoseConfig.fwd_pose,
-                 ssim_alpha: float = LossConfig.ssim_alpha, smooth_weight: float = LossConfig.smooth_weight,
-                 automask: bool = LossConfig.automask, min_reproj: bool = LossConfig.min_reproj,
-                 min_depth: float = DepthConfig.min_depth, max_depth: float = DepthConfig.max_depth,
+                 K: torch.Tensor | None, *,
+                 learn_K: bool = default_of(PoseConfig, "learn_K"),
+                 fwd_pose: bool = default_of(PoseConfig, "fwd_pose"),
+                 ssim_alpha: float = default_of(LossConfig, "ssim_alpha"),
+                 smooth_weight: float = default_of(LossConfig, "smooth_weight"),
+                 automask: bool = default_of(LossConfig, "automask"),
+                 min_reproj: bool = default_of(LossConfig, "min_reproj"),
+                 min_depth: float = default_of(DepthConfig, "min_depth"),
+                 max_depth: float = default_of(DepthConfig, "max_depth"),
                  autocast: Callable = nullcontext, k_pair: str = "first",
                  capture: dict | None = None) -> tuple[torch.Tensor, dict]:
     """The self-supervised objective on one batch.
@@ -116,19 +123,26 @@ def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, 
 class KBRModel(nn.Module):
     """Depth + pose nets under one module (one DDP wrapper); ``forward(batch)`` returns (loss, stats).
 
+    :meth:`nets` is the hook a subclass overrides to train with part of the truth in place of a net (the learning
+    check's oracles, tests/train/test_learning.py); ``fit`` takes such a subclass as ``model_cls``.
+
     Args:
-        cfg: a resolved config; its ``model`` and ``loss`` sections are read.
+        model: the ``model`` section (the nets).
+        loss: the ``loss`` section (the objective).
     """
 
-    def __init__(self, cfg: dict):
+    def __init__(self, model: ModelConfig, loss: LossConfig):
         super().__init__()
-        self.cfg = cfg
-        self.model_cfg = ModelConfig.from_dict(cfg["model"])
-        self.loss_cfg = LossConfig.from_dict(cfg.get("loss"))
-        self.depth = build_depth_net(self.model_cfg.depth)
-        self.pose = build_pose_net(self.model_cfg.pose)
+        self.model_cfg = model
+        self.loss_cfg = loss
+        self.depth = build_depth_net(model.depth)
+        self.pose = build_pose_net(model.pose)
         self.autocast: Callable = nullcontext
         self.capture: dict | None = None  # set to {} before a forward pass to receive its panel views
+
+    def nets(self, batch: dict) -> tuple[Callable, Callable, torch.Tensor | None, bool]:
+        """What the objective runs on ``batch``: (depth net, pose net, index K, learn K); here the two nets."""
+        return self.depth, self.pose, batch.get("K"), self.model_cfg.pose.learn_K
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """The objective on a batch of ``imgs``, ``aug`` and (optional) ``K``: (scalar loss, stats).
@@ -136,8 +150,8 @@ class KBRModel(nn.Module):
         With ``self.capture`` a dict, the pass also fills it (``compute_loss``'s ``capture``).
         """
         m, lc = self.model_cfg, self.loss_cfg
-        return compute_loss(self.depth, self.pose, batch["imgs"], batch["aug"], batch.get("K"),
-                            learn_K=m.pose.learn_K, fwd_pose=m.pose.fwd_pose, ssim_alpha=lc.ssim_alpha,
-                            smooth_weight=lc.smooth_weight, automask=lc.automask, min_reproj=lc.min_reproj,
-                            min_depth=m.depth.min_depth, max_depth=m.depth.max_depth, autocast=self.autocast,
-                            capture=self.capture)
+        depth, pose, K, learn_K = self.nets(batch)
+        return compute_loss(depth, pose, batch["imgs"], batch["aug"], K, learn_K=learn_K, fwd_pose=m.pose.fwd_pose,
+                            ssim_alpha=lc.ssim_alpha, smooth_weight=lc.smooth_weight, automask=lc.automask,
+                            min_reproj=lc.min_reproj, min_depth=m.depth.min_depth, max_depth=m.depth.max_depth,
+                            autocast=self.autocast, capture=self.capture)

@@ -22,25 +22,24 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
+from train.config import Config
 from train.data import SupportDataset, load_image
-from train.loader import MixedBatchSampler, MixedDataset
+from train.loader import MixedBatchSampler, MixedDataset, build_datasets
 
 TILE_H = 160  # display height of every image of a row
 GAP, TEXT_H = 6, 16
 
 
-def draw_samples(cfg: dict, data: Sequence[str | Path], n: int = 16) -> tuple[list[SupportDataset], list[dict]]:
-    """The first ``n`` training samples of epoch 0 of a run of ``cfg`` on ``data`` (seed: ``cfg["seed"]``).
+def draw_samples(cfg: Config, data: Sequence[str | Path], n: int = 16) -> tuple[list[SupportDataset], list[dict]]:
+    """The first ``n`` training samples of epoch 0 of a run of ``cfg`` on ``data`` (seed: ``cfg.seed``).
 
     Returns:
         (the training datasets, the samples of ``SupportDataset.__getitem__`` with ``dataset`` set).
     """
-    from train.trainer import build_datasets  # the run's datasets, built exactly as ``fit`` builds them
-
-    sets = build_datasets(cfg, data, "train")
-    bs = int(cfg["data"]["batch_size"])
+    sets = build_datasets(cfg, data, "train")  # the run's datasets, built exactly as ``fit`` builds them
+    bs = cfg.data.batch_size
     n_per = [max(s.spec.n_per_epoch or 0, bs) for s in sets]
-    sampler = MixedBatchSampler([len(s) for s in sets], n_per, bs, int(cfg.get("seed", 0)))
+    sampler = MixedBatchSampler([len(s) for s in sets], n_per, bs, cfg.seed)
     mixed = MixedDataset(sets)
     keys = [key for batch in sampler.batches() for key in batch][:n]
     return sets, [mixed[key] for key in keys]
@@ -95,7 +94,7 @@ def render(sets: Sequence[SupportDataset], items: Sequence[dict]) -> Image.Image
     return canvas
 
 
-def show_batch(cfg: dict, data: Sequence[str | Path], out: str | Path, n: int = 16) -> list[dict]:
+def show_batch(cfg: Config, data: Sequence[str | Path], out: str | Path, n: int = 16) -> list[dict]:
     """Write ``out/batch.png`` and ``out/batch.json`` for the first ``n`` training samples of a run.
 
     Args:

@@ -46,7 +46,7 @@ def test_fit_steps_once_per_accumulation_and_resumes_exactly(mini, tmp_path):
     cfg = tiny_cfg(**{"optim.accumulate": 2, "data.n_per_epoch": "{default: 10}"})
     full = fit(cfg, [mini], tmp_path / "full", device="cpu", max_steps=5, progress=False)
     assert full["steps"] == 5 and full["epochs"] == full["total_steps"] // 3
-    resolved = load_config(tmp_path / "full" / "config.yaml")["resolved"]
+    resolved = load_config(tmp_path / "full" / "config.yaml").resolved
     assert (resolved["batches_per_epoch"], resolved["steps_per_epoch"], resolved["accumulate"]) == (5, 3, 2)
     steps = [r for r in _log(tmp_path / "full") if "loss" in r]
     assert [r["epoch"] for r in steps] == [1, 1, 1, 2, 2]
@@ -77,8 +77,8 @@ def test_fit_steps_once_per_accumulation_and_resumes_exactly(mini, tmp_path):
 
 
 def test_kbr_accumulates_two_and_tiny_one():
-    assert load_config("kbr")["optim"]["accumulate"] == 2
-    assert load_config("kbr_pp")["optim"]["accumulate"] == 2
-    assert load_config("tiny")["optim"]["accumulate"] == 1
+    assert load_config("kbr").optim.accumulate == 2
+    assert load_config("kbr_pp").optim.accumulate == 2
+    assert load_config("tiny").optim.accumulate == 1
     with pytest.raises(ConfigError, match="optim.accumulate"):
         load_config("kbr", ["optim.accumulate=0"])

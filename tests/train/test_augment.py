@@ -1,4 +1,3 @@
-import dataclasses
 
 import numpy as np
 import pytest
@@ -56,18 +55,18 @@ def test_plan_sizes_multiple_of_32_at_most_08_of_ref():
 
 
 def test_plan_without_crop():
-    never = dataclasses.replace(KBR_AR, araug=1e-12)
+    never = KBR_AR.model_copy(update=dict(araug=1e-12))
     rng = np.random.default_rng(0)
     assert ar_plan((720, 1280), (384, 640), never, rng).out_hw == (352, 640)  # authors: fit into ref pixels
     assert ar_plan((376, 1242), (192, 640), never, rng).out_hw == (256, 864)
-    size = dataclasses.replace(never, araug_skip="size")
+    size = never.model_copy(update=dict(araug_skip="size"))
     assert ar_plan((376, 1242), (192, 640), size, rng).out_hw == (192, 640)  # the dataset's network size
     off = AugConfig.off()
     for src, net in (((720, 1280), (384, 640)), ((376, 1242), (192, 640))):
         p = ar_plan(src, net, off, rng)
         assert p.crop_hw is None and p.out_hw == net and p.label is None  # validation
     with pytest.raises(ValueError):
-        ar_plan((720, 1280), (384, 640), dataclasses.replace(never, araug_skip="nope"), rng)
+        ar_plan((720, 1280), (384, 640), never.model_copy(update=dict(araug_skip="nope")), rng)
 
 
 def test_plan_box_centred_and_other_sizes():

@@ -1,9 +1,10 @@
+import pydantic
 import pytest
 import torch
 
 from train.checks import check_shape
-from train.config import ConfigError, DepthConfig, LossConfig, ModelConfig, OptimConfig, load_config
-from train.models import build_depth_net
+from train.config import ConfigError, DepthConfig, LossConfig, ModelConfig, load_config, parse_config
+from train.models.factory import build_depth_net
 
 
 def test_check_shape_patterns():
@@ -22,18 +23,21 @@ def test_check_shape_patterns():
 
 def test_config_sections():
     cfg = load_config("kbr_pp")
-    m = ModelConfig.from_dict(cfg["model"])
-    assert m.depth.decoder == "dpt" and m.depth.img_size is None and m.pose.learn_K is True
-    assert LossConfig.from_dict(None) == LossConfig()
-    assert OptimConfig.from_dict(cfg["optim"]).schedule(10) == (600, 400)
-    assert OptimConfig.from_dict({**cfg["optim"], "total_steps": 30}).schedule(10) == (30, 20)
-    with pytest.raises(ConfigError, match="encoder"):
-        DepthConfig.from_dict({})
+    m = cfg.model
+    assert isinstance(m, ModelConfig) and m.depth.decoder == "dpt" and m.depth.img_size is None and m.pose.learn_K
+    assert load_config("kbr", ["loss.automask=true"]).loss == LossConfig()
+    assert cfg.optim.schedule(10) == (600, 400)
+    assert cfg.replace("optim", total_steps=30).optim.schedule(10) == (30, 20)
+    with pytest.raises(ConfigError, match="model.depth.encoder is required"):
+        parse_config({**cfg.to_dict(), "model": {"depth": {}, "pose": {"encoder": "resnet10t"}}})
+    with pytest.raises(pydantic.ValidationError):  # frozen: a section is never changed in place
+        cfg.optim.lr = 1.0
 
 
 def test_build_depth_net_from_section():
-    net = build_depth_net({"encoder": "resnet10t"})
+    net = build_depth_net(DepthConfig(encoder="resnet10t"))
     d = DepthConfig(encoder="resnet10t")
     assert (net.decoder_name, net.min_depth, net.max_depth) == (d.decoder, d.min_depth, d.max_depth)
-    dpt = build_depth_net(DepthConfig("vit_tiny_patch16_224", "dpt", img_size=(64, 96)), pretrained=False)
+    dpt_cfg = DepthConfig(encoder="vit_tiny_patch16_224", decoder="dpt", img_size=(64, 96))
+    dpt = build_depth_net(dpt_cfg, pretrained=False)
     assert dpt(torch.rand(1, 3, 64, 96))[0].shape == (1, 1, 64, 96)

@@ -1,4 +1,3 @@
-import dataclasses
 import json
 
 import numpy as np
@@ -12,8 +11,8 @@ from train.araug import fit_pixels
 from train.augment import AugConfig
 from train.config import load_config
 from train.data import DataError, DatasetSpec, SupportDataset, load_image
-from train.loader import MixedBatchSampler, MixedDataset, build_loader, collate
-from train.trainer import build_datasets, dataset_specs, fit
+from train.loader import MixedBatchSampler, MixedDataset, build_datasets, build_loader, collate, dataset_specs
+from train.trainer import fit
 
 
 def _ds(path, **kw):
@@ -103,13 +102,13 @@ def test_sampler_mixing_redraw_and_shards():
 def test_loader_batches_and_determinism(mini, tmp_path):
     other = make_dataset(tmp_path, "other", category="driving", size=(80, 40))
     sets = [_ds(mini, aug=AugConfig()), _ds(other, aug=AugConfig())]
-    loader = build_loader(sets, [4, 4], 2, 0, AugConfig())
+    loader = build_loader(sets, [4, 4], 2, 0)
     batches = list(loader)
     assert len(batches) == 4
     for b in batches:
         B, N, C, H, W = b["imgs"].shape
         assert (B, N, C) == (2, 3, 3) and b["aug"].shape == b["imgs"].shape and b["K"].shape == (2, 3, 3)
-    again = list(build_loader(sets, [4, 4], 2, 0, AugConfig()))
+    again = list(build_loader(sets, [4, 4], 2, 0))
     assert all(torch.equal(a["aug"], b["aug"]) for a, b in zip(batches, again))
 
 
@@ -194,7 +193,7 @@ def test_loader_sizes_from_stored_frames(jpegs):
     aug = AugConfig(araug=0.7, araug_ref=(384, 640), jitter=0, randaug=0, cutout=0)
     ds = SupportDataset(DatasetSpec(jpegs, size=(384, 640)), aug=aug)
     ratios = set()
-    for b in build_loader([ds], [48], 4, 0, aug, seed=3):
+    for b in build_loader([ds], [48], 4, 0, seed=3):
         h, w = b["imgs"].shape[-2:]
         assert b["aug"].shape == b["imgs"].shape and len({m["ratio"] for m in b["meta"]}) == 1
         for m in b["meta"]:
@@ -218,10 +217,10 @@ def test_per_dataset_sizes(tmp_path):
     val = build_datasets(cfg, [kitti, stv], "val")
     assert [tuple(d[(0, 0)]["imgs"].shape[-2:]) for d in val] == [(192, 640), (384, 640)]
     train = build_datasets(cfg, [kitti], "train")[0]
-    never = dataclasses.replace(train.aug, araug=1e-12)
+    never = train.aug.model_copy(update=dict(araug=1e-12))
     train.aug = never  # authors' rule for uncropped batches: KITTI's stored 376x1242 fitted into 384x640 pixels
     assert tuple(train[(0, 0, 0)]["imgs"].shape[-2:]) == (256, 864)
-    train.aug = dataclasses.replace(never, araug_skip="size")  # or the network size
+    train.aug = never.model_copy(update=dict(araug_skip="size"))  # or the network size
     assert tuple(train[(0, 0, 0)]["imgs"].shape[-2:]) == (192, 640)
 
 

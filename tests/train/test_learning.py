@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -31,11 +30,13 @@ from eval.metrics import depth_metrics
 from eval.predict import predict
 from eval.synth import corridor, slow_room
 from train.checkpoints import load_checkpoint
-from train.config import load_config
+from train.config import load_config, parse_config
 from train.data import load_image
 from train.export import load_depth_net
 from train.geometry import scale_intrinsics
-from train.models import build_pose_net
+from train.models.depth import depth_to_disp
+from train.models.factory import build_pose_net
+from train.objective import KBRModel
 from train.trainer import fit
 
 REPO = Path(__file__).resolve().parents[2]
@@ -69,7 +70,7 @@ def abs_rel_constant(depth: np.ndarray) -> float:
 def trained_pose_net(ckpt: Path) -> torch.nn.Module:
     """The pose net of a checkpoint, in eval mode."""
     ck = load_checkpoint(ckpt)
-    net = build_pose_net({**ck["config"]["model"]["pose"], "pretrained": False})
+    net = build_pose_net(parse_config(ck["config"]).model.pose, pretrained=False)
     net.load_state_dict(ck["model"]["pose"])
     return net.eval()
 
@@ -132,9 +133,8 @@ TRUE_POSE_SCALE = {"corridor": 0.1, "slow_room": 0.04}
 ORACLES = ("pose", "depth")
 
 
-@contextmanager
-def oracle_loss(module, scene, scale: float, given: str):
-    """Train with part of the scene's truth in the loss (a diagnostic, issue 16), the scene's K always.
+def oracle_model(module, scene, scale: float, given: str) -> type:
+    """A ``KBRModel`` that trains with part of the scene's truth (a diagnostic, issue 16), the scene's K always.
 
     ``given="pose"``: the true poses ``T = [R_s^T R_t | R_s^T (c_t - c_s) * scale]`` for the supports t - k and
     t + k instead of the pose net's (which then never trains): what the depth net and the loss reach when the
@@ -142,13 +142,11 @@ def oracle_loss(module, scene, scale: float, given: str):
     at every scale) instead of the depth net's: what the pose net learns when the depth is right.
 
     Every training batch's sample carries its target frame, its gap k and whether it was flipped (a flipped
-    sample gets the mirrored pose or depth). Validation batches (no frames) use both nets.
+    sample gets the mirrored pose or depth). Validation batches (no frames) use both nets. The oracle is the
+    supported hook ``KBRModel.nets``; ``fit`` takes the subclass as ``model_cls``.
     """
-    from train import objective
-
     if given not in ORACLES:
         raise ValueError(f"given must be one of {ORACLES}, got {given!r}")
-    plain = objective.KBRModel.forward
     mirror = np.diag([-1.0, 1.0, 1.0, 1.0])
     depths: dict[int, torch.Tensor] = {}
 
@@ -163,36 +161,28 @@ def oracle_loss(module, scene, scale: float, given: str):
             depths[frame] = F.interpolate(d, size=hw, mode="area")[0] * scale
         return depths[frame].flip(-1) if flip else depths[frame]
 
-    def forward(self, batch):
-        if "meta" not in batch:
-            return plain(self, batch)
-        B, _, _, H, W = batch["imgs"].shape
-        m, lc = self.model_cfg, self.loss_cfg
-        flips = ["flip" in x["augs"] for x in batch["meta"]]
-        depth_net, pose_net, unused = self.depth, self.pose, self.depth
-        if given == "pose":
-            poses = iter([torch.tensor(np.stack([pose(x["frame"], x["frame"] + sign * int(k), f) for x, k, f in
-                                                 zip(batch["meta"], batch["k"], flips)]), dtype=torch.float32)
-                          for sign in (-1, 1)])
-            pose_net, unused = (lambda a, b: (next(poses), None)), self.pose
-        else:
-            d = torch.stack([depth(x["frame"], f, (H, W)) for x, f in zip(batch["meta"], flips)])
-            lo, hi = 1 / m.depth.max_depth, 1 / m.depth.min_depth
-            sig = ((1 / d - lo) / (hi - lo)).clamp(0, 1)
-            disps = [sig] + [F.interpolate(sig, scale_factor=0.5**s, mode="area") for s in range(1, 4)]
-            depth_net = lambda x: disps  # noqa: E731
-        K = scale_intrinsics(torch.tensor(scene.K, dtype=torch.float32), W / scene.size[0], H / scene.size[1])
-        loss, stats = objective.compute_loss(
-            depth_net, pose_net, batch["imgs"], batch["aug"], K.expand(B, 3, 3), learn_K=False,
-            ssim_alpha=lc.ssim_alpha, smooth_weight=lc.smooth_weight, automask=lc.automask,
-            min_reproj=lc.min_reproj, min_depth=m.depth.min_depth, max_depth=m.depth.max_depth, capture=self.capture)
-        return loss + 0 * sum(p.sum() for p in unused.parameters()), stats  # the unused net: no missing grads
+    class Oracle(KBRModel):
+        def nets(self, batch):
+            if "meta" not in batch:
+                return super().nets(batch)
+            B, _, _, H, W = batch["imgs"].shape
+            d_cfg = self.model_cfg.depth
+            flips = ["flip" in x["augs"] for x in batch["meta"]]
+            depth_net, pose_net = self.depth, self.pose
+            if given == "pose":
+                poses = iter([torch.tensor(np.stack([pose(x["frame"], x["frame"] + sign * int(k), f) for x, k, f in
+                                                     zip(batch["meta"], batch["k"], flips)]), dtype=torch.float32)
+                              for sign in (-1, 1)])
+                pose_net = lambda a, b: (next(poses), None)  # noqa: E731
+            else:
+                d = torch.stack([depth(x["frame"], f, (H, W)) for x, f in zip(batch["meta"], flips)])
+                sig = depth_to_disp(d, d_cfg.min_depth, d_cfg.max_depth).clamp(0, 1)
+                disps = [sig] + [F.interpolate(sig, scale_factor=0.5**s, mode="area") for s in range(1, 4)]
+                depth_net = lambda x: disps  # noqa: E731
+            K = scale_intrinsics(torch.tensor(scene.K, dtype=torch.float32), W / scene.size[0], H / scene.size[1])
+            return depth_net, pose_net, K.expand(B, 3, 3), False
 
-    objective.KBRModel.forward = forward
-    try:
-        yield
-    finally:
-        objective.KBRModel.forward = plain
+    return Oracle
 
 
 def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | None = None,
@@ -200,18 +190,18 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
     """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true, and the
     learned pose against the true one (:func:`pose_against_truth`).
 
-    ``given``: ``pose`` or ``depth``, train with that part of the truth and the true K (:func:`oracle_loss`).
+    ``given``: ``pose`` or ``depth``, train with that part of the truth and the true K (:func:`oracle_model`).
     ``steps``: a multiple of ``tiny``'s epoch (its samples per epoch over its batch size); the schedule is
     stretched to it, the drop at the same share of training.
     """
     cfg = load_config("tiny", OVERRIDES + [f"seed={seed}"])
-    optim, per_epoch = cfg["optim"], cfg["data"]["n_per_epoch"]["default"] // cfg["data"]["batch_size"]
+    optim, per_epoch = cfg.optim, cfg.data.n_per_epoch["default"] // cfg.data.batch_size
     if steps % per_epoch:
         raise ValueError(f"steps must be a multiple of {per_epoch} (tiny's epoch), got {steps}")
-    if steps != optim["epochs"] * per_epoch:
+    if steps != optim.epochs * per_epoch:
         epochs = steps // per_epoch
         cfg = load_config("tiny", OVERRIDES + [f"optim.epochs={epochs}",
-                                               f"optim.drop_epoch={optim['drop_epoch'] * epochs / optim['epochs']}",
+                                               f"optim.drop_epoch={optim.drop_epoch * epochs / optim.epochs}",
                                                f"seed={seed}"])
     module, n_frames = SCENES[scene_name]
     manifest, scene = module.write_fixture(tmp_path / "videos", n_frames=n_frames)
@@ -220,14 +210,14 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
     assert r.exit_code == 0, r.output
     data = next(p for p in (tmp_path / "data").iterdir() if (p / "index" / "frames.parquet").exists())
     torch.manual_seed(seed)
-    with oracle_loss(module, scene, TRUE_POSE_SCALE[scene_name], given) if given else nullcontext():
-        summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=steps, progress=False)
+    model_cls = oracle_model(module, scene, TRUE_POSE_SCALE[scene_name], given) if given else KBRModel
+    summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=steps, progress=False, model_cls=model_cls)
 
     index = pq.read_table(data / "index" / "frames.parquet").to_pylist()
     rows = [x for x in index if x["split"] == "val"]
     assert len(rows) >= 10
     gt = module.render_depth(scene, [x["frame"] for x in rows])  # grid frame k is source frame k (10 FPS clips)
-    size = tuple(cfg["data"]["size"])
+    size = cfg.data.size
     paths = [tmp_path / "data" / x["path"] for x in rows]
     pred = predict(load_depth_net(tmp_path / "run" / "last.pt"), paths, size)
     pred = F.interpolate(torch.from_numpy(pred)[:, None], size=gt.shape[1:], mode="bilinear",

@@ -1,18 +1,10 @@
 import pytest
 import torch
 
-from train.models import (
-    N_SCALES,
-    ViTEncoder,
-    count_params,
-    create_depth_net,
-    create_pose_net,
-    disp_to_depth,
-    dpt_hooks,
-    format_param_counts,
-    interpolate_rel_pos_bias,
-    param_counts,
-)
+from train.models.depth import depth_to_disp, disp_to_depth
+from train.models.dpt import ViTEncoder, dpt_hooks, interpolate_rel_pos_bias
+from train.models.encoders import N_SCALES
+from train.models.factory import count_params, create_depth_net, create_pose_net, format_param_counts, param_counts
 from train.objective import compute_loss
 
 
@@ -22,6 +14,8 @@ def test_disp_to_depth_range():
     torch.testing.assert_close(scaled * depth, torch.ones(2))
     with pytest.raises(ValueError):
         disp_to_depth(torch.zeros(1), 1.0, 0.5)
+    sig = torch.rand(50)
+    torch.testing.assert_close(depth_to_disp(disp_to_depth(sig, 0.1, 100.0)[1], 0.1, 100.0), sig, atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("encoder", ["resnet10t", "convnext_atto"])
@@ -133,7 +127,7 @@ def test_pose_heads_pool_after_the_convs():
 def test_linear_pose_head_is_a_linear_layer_on_the_pooled_feature():
     # tiny's head (issue 16): pool the squeezed map, then one linear layer per output; kbr keeps the conv heads
     from train.config import ConfigError, load_config
-    from train.models import build_pose_net
+    from train.models.factory import build_pose_net
 
     torch.manual_seed(0)
     net = create_pose_net("resnet10t", head="linear").eval()
@@ -146,9 +140,9 @@ def test_linear_pose_head_is_a_linear_layer_on_the_pooled_feature():
         lin = net.pose[1]
         v = 0.01 * (f @ lin.weight[:, :, 0, 0].T + lin.bias)
     torch.testing.assert_close(T[:, :3, 3], v[:, 3:])
-    assert load_config("tiny")["model"]["pose"]["head"] == "linear"
-    assert all(load_config(c)["model"]["pose"]["head"] == "conv" for c in ("kbr", "kbr_pp"))
-    assert isinstance(build_pose_net(load_config("tiny")["model"]["pose"]).pose[0], torch.nn.AdaptiveAvgPool2d)
+    assert load_config("tiny").model.pose.head == "linear"
+    assert all(load_config(c).model.pose.head == "conv" for c in ("kbr", "kbr_pp"))
+    assert isinstance(build_pose_net(load_config("tiny").model.pose).pose[0], torch.nn.AdaptiveAvgPool2d)
     with pytest.raises(ConfigError, match="model.pose.head"):
         load_config("tiny", ["model.pose.head=mlp"])
 

@@ -42,8 +42,8 @@ def test_deferred_batches_are_the_loader_batches(mini):
 
 def test_deferred_through_loader_workers(mini):
     a, b = _pair(mini)
-    ref = list(build_loader([a], [16], 4, 1, AUG, seed=3))
-    got = [apply_batch(x) for x in build_loader([b], [16], 4, 1, AUG, seed=3)]
+    ref = list(build_loader([a], [16], 4, 1, seed=3))
+    got = [apply_batch(x) for x in build_loader([b], [16], 4, 1, seed=3)]
     assert len(ref) == len(got) == 4
     for r, g in zip(ref, got):
         assert torch.equal(r["imgs"], g["imgs"]) and torch.equal(r["K"], g["K"])

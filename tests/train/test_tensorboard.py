@@ -38,7 +38,7 @@ def test_run_writes_scalars_val_and_panels(mini, tmp_path):
     assert "val/loss" in tags["scalars"] and f"val/{mini.name}" in tags["scalars"]
     images = acc.Images("panel")
     assert [e.step for e in images] == [1, 2, 4]  # the first step, then every 2nd
-    h, w = tiny_cfg()["data"]["size"]
+    h, w = tiny_cfg().data.size
     assert (images[0].height, images[0].width) == (2 * h, 2 * w)
 
 

@@ -12,7 +12,8 @@ from tests.helpers import tiny_cfg
 from train import objective
 from train.config import ConfigError, list_configs, load_config
 from train.export import is_kbr_checkpoint, load_depth_net
-from train.trainer import fit, lr_lambda
+from train.schedule import lr_lambda
+from train.trainer import fit
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -22,13 +23,13 @@ def test_configs_resolve():
     for n in ("kbr", "kbr_pp", "fwd_pose", "fixed_supp", "fixed_k", "no_araug", "no_aug", "tiny"):
         assert n in names
         cfg = load_config(n)
-        assert cfg["optim"]["lr"] > 0 and "base" not in cfg
-    assert load_config("kbr_pp")["model"]["depth"]["decoder"] == "dpt"
-    assert load_config("fwd_pose")["model"]["pose"]["fwd_pose"] is True
-    assert load_config("fixed_k")["model"]["pose"]["learn_K"] is False
-    assert load_config("fixed_supp")["data"]["fixed_supp"] is True
-    assert load_config("no_aug")["aug"]["flip"] == 0
-    assert load_config("kbr", ["optim.lr=2e-4"])["optim"]["lr"] == 2e-4
+        assert cfg.optim.lr > 0 and "base" not in cfg.to_dict()
+    assert load_config("kbr_pp").model.depth.decoder == "dpt"
+    assert load_config("fwd_pose").model.pose.fwd_pose is True
+    assert load_config("fixed_k").model.pose.learn_K is False
+    assert load_config("fixed_supp").data.fixed_supp is True
+    assert load_config("no_aug").aug.flip == 0
+    assert load_config("kbr", ["optim.lr=2e-4"]).optim.lr == 2e-4
     with pytest.raises(ConfigError):
         load_config("nope")
     with pytest.raises(ConfigError):
@@ -139,7 +140,7 @@ def test_torchrun_two_processes_match_one(mini, tmp_path):
     first_one = next(r for r in one_log if "loss" in r)
     assert 1 / 3 < first["loss"] / first_one["loss"] < 3  # same loss scale (different batches)
     cfg = load_config(tmp_path / "two" / "config.yaml")
-    assert cfg["resolved"]["world_size"] == 2 and one["world_size"] == 1
+    assert cfg.resolved["world_size"] == 2 and one["world_size"] == 1
 
 
 def test_epoch_warmup_and_drop_follow_the_authors_schedule():
@@ -154,16 +155,14 @@ def test_epoch_warmup_and_drop_follow_the_authors_schedule():
 
 
 def test_kbr_config_is_the_papers():
-    from train.augment import AugConfig
-    from train.config import OptimConfig
-    from train.trainer import param_groups
+    from train.schedule import param_groups
 
     kbr, pp = load_config("kbr"), load_config("kbr_pp")
-    a, o = AugConfig.from_dict(kbr["aug"]), OptimConfig.from_dict(kbr["optim"])
-    assert (a.randaug, a.cutout) == (0.0, 0.0) and kbr["train"]["amp"] == "none"
+    a, o = kbr.aug, kbr.optim
+    assert (a.randaug, a.cutout) == (0.0, 0.0) and kbr.train.amp == "none"
     assert (o.warmup_epochs, o.warmup_start, o.epochs, o.drop_epoch, o.no_decay_norm_bias) == (4, 0.1, 60, 40, True)
-    p = AugConfig.from_dict(pp["aug"])
-    assert p.randaug > 0 and p.cutout > 0 and OptimConfig.from_dict(pp["optim"]).encoder_lr_mult == 0.1
+    p = pp.aug
+    assert p.randaug > 0 and p.cutout > 0 and pp.optim.encoder_lr_mult == 0.1
 
     class Net(torch.nn.Module):
         def __init__(self):
@@ -176,5 +175,5 @@ def test_kbr_config_is_the_papers():
     assert set(groups) == {"depth_encoder", "depth_encoder_no_decay", "rest", "rest_no_decay"}
     assert all(p.ndim <= 1 for g in ("depth_encoder_no_decay", "rest_no_decay") for p in groups[g]["params"])
     assert groups["rest_no_decay"]["weight_decay"] == 0.0 and "weight_decay" not in groups["rest"]
-    flat = param_groups(Net(), OptimConfig.from_dict({**kbr["optim"], "no_decay_norm_bias": False}))
+    flat = param_groups(Net(), kbr.replace("optim", no_decay_norm_bias=False).optim)
     assert [g["name"] for g in flat] == ["depth_encoder", "rest"]

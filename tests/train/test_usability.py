@@ -100,7 +100,7 @@ def test_stopping_early_and_resuming_is_the_uninterrupted_run(mini, done, tmp_pa
     assert second["resumed"] and second["steps"] == 4
     torch.testing.assert_close(_params(tmp_path / "r" / "last.pt"), _params(run / "last.pt"))
     for path in (run, tmp_path / "r"):
-        resolved = load_config(path / "config.yaml")["resolved"]
+        resolved = load_config(path / "config.yaml").resolved
         assert (resolved["total_steps"], resolved["drop_at"], resolved["stop_at"]) == (24, 16, 4)
 
 
