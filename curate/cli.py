@@ -358,3 +358,25 @@ def validate(manifest: Annotated[Path, typer.Argument(help="manifest CSV")]) -> 
     rows = _load(manifest)
     counts = Counter(r.category for r in rows)
     typer.echo(f"{manifest}: {len(rows)} rows ok (" + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ")")
+
+
+# -- the authors' split files (curate/splits.py) ------------------------------------------------------------------
+DATA = Annotated[Path, typer.Argument(help="ROOT/<dataset>: a curated dataset")]
+
+
+@app.command("export-splits")
+def export_splits(data: DATA, out: Annotated[Path, Opt("--out", help="folder for the split files")],
+                  force: Annotated[bool, Opt("--force", help="replace split files already in --out")] = False) -> None:
+    """Write the index's split as the authors' files: SlowTV all/ + one folder per category, '<seq> <stem>' lines."""
+    from curate.splits import main
+
+    raise typer.Exit(main("export", data, out, force))
+
+
+@app.command("check-splits")
+def check_splits(data: DATA, published: Annotated[Path, typer.Argument(help="the published split folder")],
+                 out: Annotated[Path | None, Opt("--out", help="write the report here (JSON)")] = None) -> None:
+    """Compare the index's split with a published one per video; exit 0 when all are identical, else 1."""
+    from curate.splits import main
+
+    raise typer.Exit(main("check", data, published, out))
