@@ -7,6 +7,9 @@ The rule (docs/architecture.md):
 - ``eval`` imports ``train`` and ``curate.index``;
 - a CLI module (``<pkg>.cli``, ``<pkg>.__main__``, ``kbr``) imports libraries, never the reverse.
 
+No Python file of ours is over ``MAX_LINES`` lines (the house rule, docs/architecture.md): a file that grows past
+it is split by job.
+
 The graph is read from the source with `ast`, so an import behind ``if TYPE_CHECKING:`` or inside a function
 is an edge like any other: a lazy import still makes a cycle, it only hides it until run time.
 """
@@ -20,6 +23,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("curate", "train", "eval")
+MAX_LINES = 400
+LINE_LIMITED = (*PACKAGES, "tests", "bench")  # folders whose .py files the line limit covers (and kbr.py)
 ALLOWED = {  # package -> packages (or single modules) of ours its library modules may import
     "curate": {"curate"},
     "train": {"train", "curate.index"},
@@ -137,6 +142,26 @@ def cycles(root: Path) -> list[list[str]]:
         if v not in index:
             visit(v)
     return found
+
+
+def long_files(root: Path, limit: int = MAX_LINES) -> list[str]:
+    """``path: N lines`` for every Python file of ours over ``limit`` lines."""
+    paths = [p for d in LINE_LIMITED for p in sorted((root / d).rglob("*.py"))] + [root / "kbr.py"]
+    out = []
+    for p in paths:
+        if p.is_file() and (n := len(p.read_text().splitlines())) > limit:
+            out.append(f"{p.relative_to(root)}: {n} lines")
+    return out
+
+
+def test_no_file_over_the_line_limit():
+    bad = long_files(REPO)
+    assert not bad, f"files over {MAX_LINES} lines (split them by job):\n" + "\n".join(bad)
+
+
+def test_the_line_limit_catches_a_long_file(tmp_path):
+    root = _tree(tmp_path, {"train/long.py": "x = 1\n" * (MAX_LINES + 1), "eval/short.py": "x = 1\n" * MAX_LINES})
+    assert long_files(root) == [f"train/long.py: {MAX_LINES + 1} lines"]
 
 
 def test_imports_go_one_way():
