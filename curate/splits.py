@@ -111,17 +111,19 @@ def load_dataset(data_dir: str | Path) -> Dataset:
     return Dataset(kind, float(fps), videos)
 
 
-def require_seqs(ds: Dataset, where: Path) -> None:
-    """Refuse (SplitError, one line a row) rows without a 5-digit ``seq`` and seqs used twice."""
+def require_seqs(ds: Dataset, where: Path, missing_ok: bool = False) -> None:
+    """Refuse (SplitError, one line a row) rows without a 5-digit ``seq`` (unless `missing_ok`), seqs used twice."""
     problems, seen = [], {}
     for v in ds.videos:
         if not v.seq:
+            if missing_ok:
+                continue
             problems.append(f"{where}: video {v.video_id!r} has no seq: give its row the authors' 5-digit sequence "
                             "number in the manifest's seq column, then run `kbr curate index`")
         elif not SEQ.match(v.seq):
             problems.append(f"{where}: video {v.video_id!r}: seq {v.seq!r} is not 5 digits (e.g. 00007)")
         elif v.seq in seen:
-            problems.append(f"{where}: video {v.video_id!r}: seq {v.seq} is also video {seen[v.seq]!r}'s")
+            problems.append(f"{where}: video {v.video_id!r}: seq {v.seq} is taken by video {seen[v.seq]!r}")
         else:
             seen[v.seq] = v.video_id
     if problems:
@@ -233,12 +235,13 @@ def check_splits(data_dir: str | Path, published: str | Path) -> dict:
 
     Returns:
         The report: ``published``, ``compared`` (the splits read), ``videos`` (one dict each, ``seq``,
-        ``video_id``, ``status``, ...) and ``counts`` per status.
+        ``video_id``, ``status``, ...), ``counts`` per status and ``no_seq`` (ok videos without a seq, not compared).
 
     Raises:
         SplitError: no index, a bad or unreadable published file.
     """
     ds = load_dataset(data_dir)
+    require_seqs(ds, Path(data_dir) / "index" / "videos.parquet", missing_ok=True)
     files = _published_files(Path(published), ds.kind)
     theirs = {mode: read_split_file(path, ds.kind) for mode, path in files.items()}
     modes = [m for m in MODES if m in files]
@@ -266,7 +269,9 @@ def check_splits(data_dir: str | Path, published: str | Path) -> dict:
                          "published_s": _last_s({m: theirs[m].get(seq, []) for m in modes}, ds.fps)})
     rows.sort(key=lambda r: r["seq"])
     counts = {s: sum(r["status"] == s for r in rows) for s in ("identical", "differs", "missing", "not_published")}
-    return {"published": str(published), "kind": ds.kind, "compared": modes, "videos": rows, "counts": counts}
+    no_seq = [v.video_id for v in ds.videos if not v.seq and v.status == "ok"]
+    return {"published": str(published), "kind": ds.kind, "compared": modes, "videos": rows, "counts": counts,
+            "no_seq": no_seq}
 
 
 def report_ok(report: dict) -> bool:
@@ -291,6 +296,8 @@ def report_lines(report: dict) -> list[str]:
         elif r["status"] == "missing":
             line += f"; {r['reason']}"
         lines.append(line)
+    if report.get("no_seq"):
+        lines.append(f"not compared, no seq: {', '.join(report['no_seq'])}")
     c = report["counts"]
     lines.append(f"{c['identical']} identical, {c['differs']} differ, {c['missing']} missing, "
                  f"{c['not_published']} not published (compared: {', '.join(report['compared'])})")

@@ -148,6 +148,16 @@ def test_a_row_without_seq_is_named(built, tmp_path):
         f"error: {root / 'stv' / 'index' / 'videos.parquet'}: video 'clip_a' has no seq: give its row the authors' "
         "5-digit sequence number in the manifest's seq column, then run `kbr curate index`"]
     assert not (tmp_path / "out").exists()
+    # check-splits compares the videos with a seq and names the others
+    pub = write_published(tmp_path / "pub", {"00001": authors_lists("00001", 330)})
+    res = curate("check-splits", root / "stv", pub)
+    assert res.exit_code == 0 and "not compared, no seq: clip_a" in res.output
+    # a seq used twice is refused by both commands
+    write_manifest(tmp_path / "stv.csv", [{**rows[0], "seq": "00001"}, rows[1]])
+    assert curate("index", manifest, "--root", root, *OPTS).exit_code == 0
+    export = curate("export-splits", root / "stv", "--out", tmp_path / "out")
+    for res in (export, curate("check-splits", root / "stv", pub)):
+        assert res.exit_code == 2 and "video 'clip_b': seq 00001 is taken by video 'clip_a'" in res.output
 
 
 def test_slowtv_manifest_carries_the_authors_seqs():
