@@ -36,6 +36,10 @@ SEQ = re.compile(r"^\d{5}$")
 LINE = {"slowtv": re.compile(r"^(\d{5}) (\d{10})$"), "cribstv": re.compile(r"^(\d{5}) (\d{10}) (\d{10})$")}
 SHAPE = {"slowtv": "'<seq> <stem>' (5 and 10 digits)", "cribstv": "'<seq> <scene> <stem>' (5, 10 and 10 digits)"}
 LFS = b"version https://git-lfs.github.com/spec/"
+# the authors' SlowTV export settings (export_slow_tv.py), by our config key and option
+AUTHORS = (("fps", "--fps", 10.0), ("trim_start_s", "--trim-start-s", 300.0), ("trim_end_s", "--trim-end-s", 300.0),
+           ("keep", "--keep", 100), ("every", "--every", 250), ("val_frac", "--val-frac", 0.9),
+           ("split_gap", "--split-gap", 100))
 
 
 class SplitError(ValueError):
@@ -66,6 +70,7 @@ class Dataset:
     kind: str
     fps: float
     videos: list[Video]
+    config: dict = field(default_factory=dict)  # index/config.json: the options it was curated with
 
 
 def _kind(index: Path, config: dict) -> str:
@@ -108,7 +113,7 @@ def load_dataset(data_dir: str | Path) -> Dataset:
                     v.items[split].append(frame - k0 + 1 if kind == "slowtv"
                                           else (seg, frame - starts.get((row["video_id"], seg), 0) + 1))
         videos.append(v)
-    return Dataset(kind, float(fps), videos)
+    return Dataset(kind, float(fps), videos, config)
 
 
 def require_seqs(ds: Dataset, where: Path, missing_ok: bool = False) -> None:
@@ -235,7 +240,8 @@ def check_splits(data_dir: str | Path, published: str | Path) -> dict:
 
     Returns:
         The report: ``published``, ``compared`` (the splits read), ``videos`` (one dict each, ``seq``,
-        ``video_id``, ``status``, ...), ``counts`` per status and ``no_seq`` (ok videos without a seq, not compared).
+        ``video_id``, ``status``, ...), ``counts`` per status, ``no_seq`` (ok videos without a seq, not compared)
+        and ``other_options`` (SlowTV: options other than the authors', so the paper's split cannot match).
 
     Raises:
         SplitError: no index, a bad or unreadable published file.
@@ -270,8 +276,10 @@ def check_splits(data_dir: str | Path, published: str | Path) -> dict:
     rows.sort(key=lambda r: r["seq"])
     counts = {s: sum(r["status"] == s for r in rows) for s in ("identical", "differs", "missing", "not_published")}
     no_seq = [v.video_id for v in ds.videos if not v.seq and v.status == "ok"]
+    other = [f"{opt} {ds.config[key]} (the authors': {value})" for key, opt, value in AUTHORS
+             if ds.kind == "slowtv" and key in ds.config and float(ds.config[key]) != value]
     return {"published": str(published), "kind": ds.kind, "compared": modes, "videos": rows, "counts": counts,
-            "no_seq": no_seq}
+            "no_seq": no_seq, "other_options": other}
 
 
 def report_ok(report: dict) -> bool:
@@ -296,6 +304,9 @@ def report_lines(report: dict) -> list[str]:
         elif r["status"] == "missing":
             line += f"; {r['reason']}"
         lines.append(line)
+    if report.get("other_options"):
+        lines.append("note: curated with options other than the authors', so the paper's split cannot match: "
+                     + ", ".join(report["other_options"]))
     if report.get("no_seq"):
         lines.append(f"not compared, no seq: {', '.join(report['no_seq'])}")
     c = report["counts"]

@@ -76,6 +76,9 @@ def test_check_identical_in_the_authors_order(built, tmp_path):
     res = curate("check-splits", data, pub, "--out", tmp_path / "report.json")
     assert res.exit_code == 0, res.output
     assert "2 identical, 0 differ, 0 missing, 0 not published (compared: train, val)" in res.output
+    assert ("note: curated with options other than the authors', so the paper's split cannot match: --trim-start-s "
+            "2.0 (the authors': 300.0), --trim-end-s 2.0 (the authors': 300.0), --keep 10 (the authors': 100), "
+            "--every 25 (the authors': 250), --split-gap 5 (the authors': 100)") in res.output
     report = json.loads((tmp_path / "report.json").read_text())
     assert [(v["seq"], v["video_id"], v["status"]) for v in report["videos"]] == [
         ("00001", "clip_b", "identical"), ("00003", "clip_a", "identical")]
