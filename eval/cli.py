@@ -134,8 +134,9 @@ def table_cmd(
     published: Annotated[list[Path] | None, typer.Option(
         "--published", help="the authors' results/<experiment> folder (e.g. results/kbr): each model in it is a "
         "row, after RESULTS_DIR's (repeatable)")] = None,
-    ckpt: Annotated[str, typer.Option("--ckpt", help="published results of this checkpoint: last (as the KBR "
-                                      "tables) or best")] = "last",
+    ckpt: Annotated[str, typer.Option("--ckpt", help="published results of this checkpoint: auto (as the authors' "
+                                      "main table: last for results/kbr models, best for the baselines, whose KITTI "
+                                      "rows are stereo-scaled), last or best")] = "auto",
     datasets: Annotated[str | None, typer.Option("--datasets", help="headline (the nine datasets of the KBR "
                                                  "tables), or a comma list; default: every dataset found")] = None,
     protocol: Annotated[str | None, typer.Option("--protocol", help="kbr (the mean rank counts the improvement "
@@ -144,25 +145,35 @@ def table_cmd(
 ) -> None:
     """Build the KBR-style table: AbsRel and F-Score (or delta<1.25) per dataset, mean rank, improvement."""
     from eval.align import parse_align
-    from eval.table import build_table, load_results, parse_source, published_models, resolve_datasets, write_table
+    from eval.render import write_table
+    from eval.table import build_table, load_results, parse_source, published_models, resolve_datasets
 
-    try:
-        sources = list(results or [])
-        for root in published or []:
-            sources += published_models(root)
-        if not sources:
-            raise ValueError("no results: give RESULTS_DIR or --published")
+    error = None
+    with warnings.catch_warnings(record=True) as caught:  # shown after the table is built, or before its error
+        warnings.simplefilter("always", UserWarning)
         try:
-            a = parse_align(align)
-        except ValueError:
-            if not align.isidentifier():  # a published mode name such as stereo
-                raise
-            a = align
-        records = load_results(sources, a if isinstance(a, str) else float(a), ckpt=ckpt)
-        table = build_table(records, ref, [parse_source(s)[0] for s in sources], align=str(align), protocol=protocol,
-                            datasets=resolve_datasets(datasets))
-    except (FileNotFoundError, ValueError) as e:
-        raise _fail(str(e)) from None
+            sources = list(results or [])
+            for root in published or []:
+                sources += published_models(root)
+            if not sources:
+                raise ValueError("no results: give RESULTS_DIR or --published")
+            if ckpt not in ("auto", "last", "best"):
+                raise ValueError(f"--ckpt {ckpt!r}: choose auto, last or best")
+            try:
+                a = parse_align(align)
+            except ValueError:
+                if not align.isidentifier():  # a published mode name such as stereo
+                    raise
+                a = align
+            records = load_results(sources, a if isinstance(a, str) else float(a), ckpt=ckpt)
+            table = build_table(records, ref, [parse_source(s)[0] for s in sources], align=str(align),
+                                protocol=protocol, datasets=resolve_datasets(datasets))
+        except (FileNotFoundError, ValueError) as e:
+            error = str(e)
+    for w in caught:
+        typer.echo(f"warning: {w.message}", err=True)
+    if error is not None:
+        raise _fail(error)
     paths = write_table(table, out)
     typer.echo(paths["md"].read_text())
     typer.echo("written: " + ", ".join(str(p) for p in paths.values()))

@@ -102,8 +102,9 @@ def run(out: Path, n: int = 6, hw: tuple[int, int] = (96, 320), index: Path | No
     from PIL import Image
 
     from eval.predict import save_preds, write_viz
+    from eval.render import write_table
     from eval.runner import run_predict, run_score
-    from eval.table import build_table, load_results, write_table
+    from eval.table import build_table, load_results
     from eval.targets import save_targets
 
     out = Path(out)

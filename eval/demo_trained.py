@@ -99,10 +99,11 @@ def run(out: Path, data: Path, run_dir: Path, device: str = "cpu") -> dict:
     import yaml
 
     from eval.predict import load_preds, save_preds
+    from eval.render import write_table
     from eval.runner import run_predict, run_score
     from eval.score import EvalWarning
     from eval.synth.corridor import Corridor, render_depth
-    from eval.table import build_table, load_results, write_table
+    from eval.table import build_table, load_results
     from eval.targets import save_targets
 
     out, run_dir = Path(out), Path(run_dir)

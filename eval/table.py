@@ -13,13 +13,15 @@ The authors' per-seed results (their repository's ``results/<experiment>/<model>
 <dataset>_<ckpt>_<align>.yaml``, keys such as ``AbsRel``, ``F-Score (10)`` and the LaTeX-named delta < 1.25) are
 read too: ``PUBLISHED_DATASETS`` maps their dataset names (``mc``, ``syns_test``, ...) to ours and
 ``PUBLISHED_METRICS`` their metric names to our keys, so a new model can sit beside the published baselines
-without re-running them.
+without re-running them. Each published model's checkpoint is picked as ``generate_tables.py`` ``main`` does
+(``published_ckpt``): ``last`` for the KBR models, ``best`` for the baselines, and the stereo-scaled KITTI files of
+the self-supervised baselines, which have no ``lsqr`` one there.
+
+Rendering (Markdown, LaTeX, CSV, PNG) is ``eval.render``.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import re
@@ -50,8 +52,6 @@ EDGE_ONLY = {"edge_acc", "edge_comp", "dir_acc", "dir_under", "dir_over"}  # com
 LEGACY_METRICS = {"F-Score": ("f_score_10", 1.0), r"$\delta < 1.25$": ("delta_1.25", 100.0)}
 PUBLISHED_FILE = re.compile(r"^(?P<dataset>.+)_(?P<ckpt>last|best)_(?P<align>[^_]+)\.yaml$")
 
-LABELS = {"abs_rel": "AbsRel", "f_score_10": "F", "delta_1.25": "δ<1.25"}
-LATEX_LABELS = {"abs_rel": r"Rel$\downarrow$", "f_score_10": r"F$\uparrow$", "delta_1.25": r"$\delta_{1.25}\uparrow$"}
 
 
 @dataclass
@@ -66,6 +66,7 @@ class Table:
     protocol: str = DEFAULT_PROTOCOL
     rank: dict[str, float] = field(default_factory=dict)
     improvement: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)  # shown in the caption (e.g. which entries are stereo-scaled)
 
     def mean(self, model: str, col: tuple[str, str]) -> float:
         """Mean over seeds of ``model`` in column ``col`` (NaN when it has no value)."""
@@ -123,19 +124,44 @@ def _load_yaml(path: Path):
         raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
 
 
-def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "last") -> list[dict]:
+def published_ckpt(folder: Path, ckpt: str = "auto") -> str:
+    """The published checkpoint read for a model folder: ``ckpt``, or under ``auto`` the authors' choice.
+
+    ``auto`` is ``api/eval/generate_tables.py`` ``main``: ``last`` for the models of their ``results/kbr``
+    experiment, ``best`` for every baseline (``benchmark``, ``midas``, ``newcrfs``: they publish only ``best``).
+    """
+    if ckpt != "auto":
+        return ckpt
+    return "last" if Path(folder).resolve().parent.name == "kbr" else "best"
+
+
+def _finite_metrics(metrics: dict, path: Path) -> dict:
+    bad = [k for k, v in metrics.items() if not isinstance(v, (int, float)) or not math.isfinite(v)]
+    if bad:
+        warnings.warn(f"{path}: {', '.join(bad[:5])} not a finite number: left out of the table", UserWarning,
+                      stacklevel=3)
+    return {k: v for k, v in metrics.items() if k not in bad}
+
+
+def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") -> list[dict]:
     """Collect the results under each source folder (recursively) that were scored with ``align``.
 
     Two kinds of file are read: our metrics JSONs (``kbr eval score``) and the authors' published results YAMLs,
-    ``results/<dataset>_<ckpt>_<align>.yaml`` (their dataset and metric names mapped to ours).
+    ``results/<dataset>_<ckpt>_<align>.yaml`` (their dataset and metric names mapped to ours). Under ``ckpt`` =
+    ``auto`` a published model without an ``lsqr`` file for a dataset falls back on its ``stereo`` one, as the
+    authors' table takes the stereo-scaled KITTI rows of their self-supervised baselines (``generate_tables.py``:
+    ``mode='stereo'`` for ``benchmark``); the record then says ``align: stereo``.
+
+    Warns (``UserWarning``) when a model has no result at ``align`` where it has some at another alignment or
+    checkpoint (``constant: no lsqr results; found median``), and when a file holds no finite metric.
 
     Args:
         sources: ``DIR`` or ``NAME=DIR``, one folder per model (seeds below it).
         align: the alignment to keep (``lsqr``, ``median``, a number, or a published mode name such as ``stereo``).
-        ckpt: the published checkpoint to keep (``last``, as the KBR tables, or ``best``).
+        ckpt: the published checkpoint to keep: ``auto`` (``published_ckpt``), ``last`` or ``best``.
 
     Returns:
-        Records ``{model, dataset, metrics, path, protocol}``.
+        Records ``{model, dataset, metrics, path, protocol, align}``.
 
     Raises:
         FileNotFoundError: a source folder is missing.
@@ -145,6 +171,8 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "last") ->
         model, folder = parse_source(spec)
         if not folder.is_dir():
             raise FileNotFoundError(f"{folder}: no such results folder")
+        found: dict[str, set[str]] = {}  # dataset -> what else was there ("median", "best lsqr", ...)
+        mine = []
         for path in sorted(folder.rglob("*.json")):
             try:
                 data = json.loads(path.read_text())
@@ -152,19 +180,48 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "last") ->
                 continue
             if not isinstance(data, dict) or not isinstance(data.get("metrics"), dict):
                 continue  # not a metrics file (e.g. a config)
+            dataset = canonical_dataset(data.get("dataset") or path.stem)
             if str(data.get("align")) != str(align):
+                found.setdefault(dataset, set()).add(str(data.get("align")))
                 continue
-            records.append({"model": model, "dataset": canonical_dataset(data.get("dataset") or path.stem),
-                            "metrics": data["metrics"], "path": str(path), "protocol": data.get("protocol")})
+            metrics = _finite_metrics(data["metrics"], path)
+            if not metrics:
+                warnings.warn(f"{path}: no metrics (nothing was scored): left out of the table", UserWarning,
+                              stacklevel=2)
+                continue
+            mine.append({"model": model, "dataset": dataset, "metrics": metrics, "path": str(path),
+                         "protocol": data.get("protocol"), "align": str(align)})
+        want = published_ckpt(folder, ckpt)
+        files: dict[tuple[str, str], list[Path]] = {}  # (dataset, align) -> files of the wanted checkpoint
         for path in sorted(folder.rglob("*.yaml")):
             m = PUBLISHED_FILE.match(path.name)
-            if not m or path.parent.name != "results" or m["ckpt"] != ckpt or m["align"] != str(align):
+            if not m or path.parent.name != "results":
                 continue
-            data = _load_yaml(path)
-            if not isinstance(data, dict):
+            dataset = PUBLISHED_DATASETS.get(m["dataset"], m["dataset"])
+            if m["ckpt"] != want:
+                found.setdefault(dataset, set()).add(f"{m['ckpt']} {m['align']}")
                 continue
-            records.append({"model": model, "dataset": PUBLISHED_DATASETS.get(m["dataset"], m["dataset"]),
-                            "metrics": published_metrics(data), "path": str(path), "protocol": "kbr"})
+            files.setdefault((dataset, m["align"]), []).append(path)
+        for dataset in dict.fromkeys(d for d, _ in files):
+            used = str(align)
+            if (dataset, used) not in files and ckpt == "auto" and used == "lsqr" and (dataset, "stereo") in files:
+                used = "stereo"
+            for a in {a for d, a in files if d == dataset} - {used}:
+                found.setdefault(dataset, set()).add(f"{want} {a}")
+            for path in files.get((dataset, used), []):
+                data = _load_yaml(path)
+                if isinstance(data, dict):
+                    mine.append({"model": model, "dataset": dataset, "metrics": published_metrics(data),
+                                 "path": str(path), "protocol": "kbr", "align": used})
+        have = {r["dataset"] for r in mine}
+        missing = {d: sorted(v) for d, v in found.items() if d not in have}
+        if missing and not mine:
+            warnings.warn(f"{model}: no {align} results; found {', '.join(sorted(set().union(*missing.values())))}",
+                          UserWarning, stacklevel=2)
+        elif missing:
+            warnings.warn(f"{model}: no {align} results for " + "; ".join(
+                f"{d} (found {', '.join(v)})" for d, v in missing.items()), UserWarning, stacklevel=2)
+        records += mine
     return records
 
 
@@ -260,6 +317,13 @@ def build_table(records: list[dict], ref: str, models: list[str] | None = None, 
                 if col[0] == r["dataset"] and col[1] in r["metrics"]:
                     values[r["model"]].setdefault(col, []).append(float(r["metrics"][col[1]]))
     table = Table(models, columns, values, ref, str(align), protocol)
+    other = {}
+    for r in records:
+        if r["model"] in values and r.get("align") not in (None, str(align)):
+            other.setdefault(r["align"], {}).setdefault(r["model"], set()).add(r["dataset"])
+    for a, by_model in other.items():
+        table.notes.append(f"{a} alignment (the authors' table): " + "; ".join(
+            f"{m} on {', '.join(sorted(ds))}" for m, ds in by_model.items()) + ".")
     table.improvement = relative_improvement(table)
     table.rank = mean_rank(table, with_improvement=protocol == "kbr")
     return table
@@ -303,123 +367,3 @@ def relative_improvement(table: Table) -> dict[str, float]:
                 imp.append(100.0 * sign * (v - r) / abs(r))
         out[m] = float(np.mean(imp)) if imp else math.nan
     return out
-
-
-def _cell(table: Table, m: str, col, precision: int, pm: str) -> str:
-    mu, sd = table.mean(m, col), table.std(m, col)
-    if math.isnan(mu):
-        return "-"
-    return f"{mu:.{precision}f}" + ("" if math.isnan(sd) else f"{pm}{sd:.{precision}f}")
-
-
-def _best(table: Table, col) -> str | None:
-    sign = 1.0 if col[1] in HIGHER_IS_BETTER else -1.0
-    vals = {m: table.mean(m, col) for m in table.models if not math.isnan(table.mean(m, col))}
-    return max(vals, key=lambda m: sign * vals[m]) if vals else None
-
-
-def to_markdown(table: Table, precision: int = 2) -> str:
-    """Markdown; the best entry of each column in bold, the reference row marked with *."""
-    head = ["Model", "Rank↓", "Impr.%↑"] + [f"{ds} {LABELS.get(k, k)}{'↑' if k in HIGHER_IS_BETTER else '↓'}"
-                                            for ds, k in table.columns]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
-    best = {col: _best(table, col) for col in table.columns}
-    for m in table.models:
-        cells = [m + (" *" if m == table.ref else ""), f"{table.rank[m]:.2f}", f"{table.improvement[m]:+.2f}"]
-        for col in table.columns:
-            c = _cell(table, m, col, precision, " ± ")
-            cells.append(f"**{c}**" if best[col] == m and len(table.models) > 1 else c)
-        lines.append("| " + " | ".join(cells) + " |")
-    lines.append("")
-    lines.append(caption(table))
-    return "\n".join(lines) + "\n"
-
-
-def caption(table: Table) -> str:
-    """The table's caption: protocol, alignment, what the multi-task columns are, which SYNS-Patches split."""
-    rank = ("the metric columns and the improvement column, as the authors' generate_tables.py"
-            if table.protocol == "kbr" else "the metric columns")
-    syns = [ds for ds in dict.fromkeys(d for d, _ in table.columns) if ds.startswith("syns_")]
-    split = f" SYNS-Patches: the {' and '.join(s.removeprefix('syns_') for s in syns)} split." if syns else ""
-    return (f"Protocol: {table.protocol}. Alignment: {table.align}. Rank: mean over {rank}. Impr.: mean relative "
-            f"improvement over {table.ref} (*).{split}")
-
-
-def _tex(s: str) -> str:
-    return s.replace("_", r"\_").replace("%", r"\%").replace("&", r"\&")
-
-
-def to_latex(table: Table, precision: int = 2) -> str:
-    """A ``tabular`` with a dataset header row over the metric columns; best entries in bold."""
-    datasets = list(dict.fromkeys(ds for ds, _ in table.columns))
-    spans = [sum(1 for d, _ in table.columns if d == ds) for ds in datasets]
-    out = [f"% {caption(table)}", r"\begin{tabular}{l" + "r" * (2 + len(table.columns)) + "}", r"\toprule"]
-    out.append(" & " + r"\multicolumn{2}{c}{MT} & " + " & ".join(
-        rf"\multicolumn{{{n}}}{{c}}{{{_tex(ds)}}}" for ds, n in zip(datasets, spans)) + r" \\")
-    out.append(r"Model & Rank$\downarrow$ & \%$\uparrow$ & " + " & ".join(
-        LATEX_LABELS.get(k, _tex(k)) for _, k in table.columns) + r" \\")
-    out.append(r"\midrule")
-    best = {col: _best(table, col) for col in table.columns}
-    for m in table.models:
-        cells = [_tex(m), f"{table.rank[m]:.2f}", f"{table.improvement[m]:+.2f}"]
-        for col in table.columns:
-            c = _cell(table, m, col, precision, r" $\pm$ ")
-            cells.append(rf"\textbf{{{c}}}" if best[col] == m and len(table.models) > 1 else c)
-        out.append(" & ".join(cells) + r" \\")
-    out += [r"\bottomrule", r"\end{tabular}"]
-    return "\n".join(out) + "\n"
-
-
-def to_csv(table: Table) -> str:
-    """One row per model: seeds, rank, improvement, then mean and std of each column."""
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["model", "n_seeds", "mean_rank", "rel_improvement_pct"]
-               + [f"{ds}/{k}/{s}" for ds, k in table.columns for s in ("mean", "std")])
-    for m in table.models:
-        row = [m, table.n_seeds(m), table.rank[m], table.improvement[m]]
-        for col in table.columns:
-            row += [table.mean(m, col), table.std(m, col)]
-        w.writerow(["" if isinstance(x, float) and math.isnan(x) else x for x in row])
-    return buf.getvalue()
-
-
-def bar_plot(table: Table, path: Path) -> Path:
-    """A PNG with one panel per metric column: a bar per model, std error bars across seeds."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    n = len(table.columns)
-    ncols = min(n, 4)
-    nrows = math.ceil(n / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(3.2 * ncols, 2.6 * nrows), squeeze=False)
-    colours = matplotlib.colormaps["tab10"](np.arange(len(table.models)) % 10)
-    for ax, col in zip(axes.ravel(), table.columns):
-        mu = [table.mean(m, col) for m in table.models]
-        sd = [0.0 if math.isnan(table.std(m, col)) else table.std(m, col) for m in table.models]
-        ax.bar(range(len(mu)), np.nan_to_num(mu), yerr=sd, color=colours, capsize=3)
-        ax.set_title(f"{col[0]} {LABELS.get(col[1], col[1])}{'↑' if col[1] in HIGHER_IS_BETTER else '↓'}",
-                     fontsize=9)
-        ax.set_xticks(range(len(mu)), table.models, rotation=30, ha="right", fontsize=7)
-    for ax in axes.ravel()[n:]:
-        ax.axis("off")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
-def write_table(table: Table, out: Path, stem: str = "table") -> dict[str, Path]:
-    """Write ``<stem>.md``, ``.tex``, ``.csv`` and ``.png`` into ``out``; returns the paths by format."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"md": out / f"{stem}.md", "tex": out / f"{stem}.tex", "csv": out / f"{stem}.csv"}
-    paths["md"].write_text(to_markdown(table))
-    paths["tex"].write_text(to_latex(table))
-    paths["csv"].write_text(to_csv(table))
-    paths["png"] = bar_plot(table, out / f"{stem}.png")
-    return paths

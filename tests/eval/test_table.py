@@ -5,16 +5,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from eval.table import (
-    build_table,
-    load_results,
-    mean_rank,
-    relative_improvement,
-    to_csv,
-    to_latex,
-    to_markdown,
-    write_table,
-)
+from eval.render import to_csv, to_latex, to_markdown, write_table
+from eval.table import build_table, load_results, mean_rank, relative_improvement
 
 
 def kbr_cli(*args):

@@ -1,0 +1,100 @@
+"""The authors' main table: KBR rows from `last`, baselines from `best`, the self-supervised baselines' KITTI rows
+stereo-scaled; a cell from fewer seeds says so; missing results are named, never drawn as zero."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from eval.render import to_markdown, write_table
+from eval.table import build_table, load_results, published_models
+from tests.eval.test_table import ABLATION, kbr_cli, write
+
+BASELINES = Path(__file__).parent / "data" / "kbr_baselines_042.json"
+
+
+@pytest.fixture()
+def authors(tmp_path):
+    """results/{kbr,midas,benchmark}: the KBR base model (3 seeds, `last`), DPT-BEiT-L-512 and monodepth2-MS
+    (seed 42, `best`; monodepth2's KITTI file is `stereo`), each file's AbsRel and F-Score / delta < 1.25 copied from
+    jspenmar/slowtv_monodepth results/, with the legacy key names those baseline files use."""
+    root = tmp_path / "results"
+    files = {f"kbr/{k}": v for k, v in json.loads(ABLATION.read_text()).items() if k.startswith("base/")}
+    files |= json.loads(BASELINES.read_text())
+    for rel, metrics in files.items():
+        path = root / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(f"{k}: {v!r}\n" for k, v in metrics.items()))
+    # files the table must not read: a median run, and a `last` baseline checkpoint
+    (root / "midas" / "DPT_BEiT_L_512" / "042" / "results" / "nyud_best_median.yaml").write_text("AbsRel: 99.0\n")
+    (root / "midas" / "DPT_BEiT_L_512" / "042" / "results" / "nyud_last_lsqr.yaml").write_text("AbsRel: 98.0\n")
+    return root
+
+
+def rows_of(md):
+    return {line.split("|")[1].strip().rstrip(" *"): [c.strip().strip("*").split(" ±")[0]
+                                                      for c in line.split("|")[2:-1]]
+            for line in md.splitlines()[2:] if line.startswith("| ")}
+
+
+def test_the_authors_main_table_picks_their_checkpoints(authors, tmp_path):
+    code, out = kbr_cli("eval", "table", "--published", authors / "kbr", "--published", authors / "midas",
+                        "--published", authors / "benchmark", "--ref", "base", "--out", tmp_path / "t")
+    assert code == 0, out
+    md = (tmp_path / "t" / "table.md").read_text()
+    rows = rows_of(md)
+    # the authors' published numbers (DPT-BEiT-L-512 is one run; its delta files hold fractions)
+    assert rows["DPT_BEiT_L_512"][2:] == ("9.45 44.22 13.55 16.58 10.70 22.63 31.08 61.51 21.38 46.46 21.47 17.73 7.89 "
+                                          "93.34 5.40 96.54 10.45 89.68").split()
+    assert rows["monodepth2_MS"][2:4] == ["7.99", "49.23"]  # KITTI: the stereo-scaled file
+    assert rows["base"][2:4] == ["6.84", "56.17"] and rows["base"][1] == "+0.00"
+    assert "stereo alignment (the authors' table): monodepth2_MS on kitti_eigen_benchmark" in md
+    # the improvement over base, as generate_tables.py computes it, from the same files
+    records = load_results(published_models(authors / "kbr") + published_models(authors / "midas"))
+    t = build_table(records, "base")
+    imp = []
+    for col in t.columns:
+        x, r = t.mean("DPT_BEiT_L_512", col), t.mean("base", col)
+        imp.append(100 * (x - r) / r * (1 if col[1] != "abs_rel" else -1))
+    assert t.improvement["DPT_BEiT_L_512"] == pytest.approx(np.mean(imp))
+    assert len(t.columns) == 18 and not math.isnan(t.rank["DPT_BEiT_L_512"])
+
+
+def test_last_checkpoints_only_name_what_the_baselines_have(authors, tmp_path):
+    code, out = kbr_cli("eval", "table", "--published", authors / "kbr", "--published", authors / "benchmark",
+                        "--ref", "base", "--ckpt", "last", "--out", tmp_path / "t")
+    assert code == 0, out
+    assert "warning: monodepth2_MS: no lsqr results; found best lsqr, best stereo" in out
+    code, out = kbr_cli("eval", "table", "--published", authors / "kbr", "--ref", "base", "--ckpt", "newest")
+    assert code == 2 and "--ckpt 'newest'" in out
+
+
+def test_a_model_scored_another_way_is_named(tmp_path):
+    write(tmp_path / "kbr_model" / "s0", "nyud", {"abs_rel": 12.0, "delta_1.25": 85.0})
+    write(tmp_path / "constant" / "s0", "nyud", {"abs_rel": 40.0, "delta_1.25": 30.0}, align="median")
+    code, out = kbr_cli("eval", "table", tmp_path / "kbr_model", tmp_path / "constant", "--ref", "kbr_model",
+                        "--out", tmp_path / "t")
+    assert code == 0 and "warning: constant: no lsqr results; found median" in out
+    md = (tmp_path / "t" / "table.md").read_text()
+    assert "| constant | - | - | - | - |" in md  # a missing row is `-`, never 0 or nan
+    # the chart leaves the missing bar out; table.png draws the table itself
+    paths = write_table(build_table(load_results([str(tmp_path / "kbr_model"), str(tmp_path / "constant")]),
+                                    "kbr_model"), tmp_path / "u")
+    assert Image.open(paths["png"]).size[0] > 300 and paths["chart"].is_file()
+
+
+def test_fewer_seeds_than_the_row_claims(tmp_path):
+    for seed, (rel, d) in enumerate(((10.0, 80.0), (12.0, 82.0), (11.0, None))):
+        write(tmp_path / "m" / f"s{seed}", "nyud", {"abs_rel": rel} | ({"delta_1.25": d} if d else {}))
+    write(tmp_path / "m" / "s3", "tum", {"abs_rel": float("nan"), "delta_1.25": 70.0})  # a NaN is left out, named
+    with pytest.warns(UserWarning, match=r"s3/m.json: abs_rel not a finite number"):
+        records = load_results([str(tmp_path / "m")])
+    md = to_markdown(build_table(records, "m"))
+    assert "11.00 ± 1.00 |" in md and "81.00 ± 1.41 (2/3)" in md and "70.00 (1/3)" in md
+    assert "(k/n): from k of the row's n seeds" in md
+    write(tmp_path / "empty" / "s0", "nyud", {})
+    with pytest.warns(UserWarning, match="no metrics"):
+        assert load_results([str(tmp_path / "empty")]) == []
