@@ -43,7 +43,7 @@ REPO = Path(__file__).resolve().parents[2]
 STEPS = 300
 # Trained AbsRel at most RATIO x the best constant depth's, and a held-out disparity spread (std / mean) of at least
 # MIN_SPREAD: a collapsed net has 0 to 0.008. Issue 16 asks for 0.7 on both scenes; `tiny` over seeds 0 / 1 / 2
-# (README, "tiny"; OMP_NUM_THREADS=1): corridor 0.700 / 0.728 / 0.621, slow room 0.774 / 0.705 / 0.729. The suite
+# (docs/experiments/2026-12-tiny-and-the-slow-room.md; OMP_NUM_THREADS=1): corridor 0.700 / 0.728 / 0.621, slow room 0.774 / 0.705 / 0.729. The suite
 # (seed 0) holds each scene to a bound above that spread, which a collapsed or barely trained net (0.93 to 1.0)
 # does not pass.
 RATIO = {"corridor": 0.8, "slow_room": 0.85}
