@@ -28,6 +28,7 @@ from pathlib import Path
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from curate.manifest import SAFE_NAME
 from curate.sampling import exact
 from curate.util import atomic_write_bytes, atomic_write_json, read_json
 
@@ -104,7 +105,7 @@ def load_dataset(data_dir: str | Path) -> Dataset:
     for row in pq.read_table(index / "videos.parquet").to_pylist():
         v = Video(row["video_id"], row["seq"], (row["category"] or "").lower(), row["status"], row["error"])
         if row["duration_s"] is not None and kind == "slowtv":
-            v.trimmed_s = max(0.0, row["duration_s"] - (row["trim_start_s"] or 0) - (row["trim_end_s"] or 0))
+            v.trimmed_s = round(max(0.0, row["duration_s"] - (row["trim_start_s"] or 0) - (row["trim_end_s"] or 0)), 3)
         if row["status"] == "ok":
             mine = frames.filter(pc.equal(frames["video_id"], row["video_id"])).sort_by("frame")
             k0 = math.ceil(exact(row["trim_start_s"] or 0) * fps)
@@ -131,6 +132,9 @@ def require_seqs(ds: Dataset, where: Path, missing_ok: bool = False) -> None:
             problems.append(f"{where}: video {v.video_id!r}: seq {v.seq} is taken by video {seen[v.seq]!r}")
         else:
             seen[v.seq] = v.video_id
+        if ds.kind == "slowtv" and v.category and (not SAFE_NAME.match(v.category) or v.category == "all"):
+            problems.append(f"{where}: video {v.video_id!r}: category {v.category!r} cannot name a split folder "
+                            "(1-64 of a-z 0-9 . _ -, not 'all')")
     if problems:
         raise SplitError(problems)
 
@@ -143,8 +147,9 @@ def format_item(kind: str, seq: str, item) -> str:
 def split_files(ds: Dataset) -> dict[str, str]:
     """The split files' text by path relative to the output folder (videos in ascending seq)."""
     videos = sorted((v for v in ds.videos if v.status == "ok"), key=lambda v: v.seq)
+    categories = sorted({v.category for v in videos} - {""})
     groups = {"": videos} if ds.kind == "cribstv" else {
-        "all": videos, **{c: [v for v in videos if v.category == c] for c in sorted({v.category for v in videos})}}
+        "all": videos, **{c: [v for v in videos if v.category == c] for c in categories}}
     out = {}
     for folder, members in groups.items():
         for mode in MODES:

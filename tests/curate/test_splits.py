@@ -191,3 +191,14 @@ def test_cribstv_lines_and_check(tmp_path):
     (tmp_path / "out" / "train_files.txt").write_text("".join(ln + "\n" for ln in train[:-1]))
     res = curate("check-splits", data, tmp_path / "out")
     assert res.exit_code == 1 and "00007 tour: differs" in res.output
+
+
+def test_a_category_that_cannot_name_a_folder_is_refused(tmp_path):
+    from curate.splits import Dataset, SplitError, Video, require_seqs
+
+    ds = Dataset("slowtv", 10.0, [Video("a", "00000", "../up", "ok"), Video("b", "00001", "all", "ok")])
+    with pytest.raises(SplitError) as e:
+        require_seqs(ds, tmp_path)
+    assert [p.split(": ", 1)[1] for p in e.value.problems] == [
+        "video 'a': category '../up' cannot name a split folder (1-64 of a-z 0-9 . _ -, not 'all')",
+        "video 'b': category 'all' cannot name a split folder (1-64 of a-z 0-9 . _ -, not 'all')"]
