@@ -11,7 +11,9 @@ install without ``train`` skips them. Checkpoints are unpickled with ``torch.loa
 Resizing: for a benchmark (a targets NPZ) images are resized as the authors' evaluation datasets do (PIL
 bilinear on the 8-bit image, e.g. slowtv_monodepth ``src/datasets/kitti_raw.py`` ``_load_image``); for a folder
 of images as their ``api/quickstart/run.py`` does (torch bilinear, ``align_corners=False``, on the float
-image), at the size its ``get_img_shape`` gives (``quickstart_size``).
+image), each image at the size its ``get_img_shape`` gives it (``quickstart_size``), so a folder of mixed sizes
+and orientations gives predictions of mixed sizes: the NPZ then holds them zero-padded with their true sizes in
+``shape`` (``save_preds``, ``load_preds``).
 
 torch is imported inside the functions, so ``import eval.predict`` stays cheap.
 """
@@ -168,6 +170,60 @@ def quickstart_size(h: int, w: int, width: int = 640, height: int = 384) -> tupl
     return max(32, round(new_h / 32) * 32), max(32, round(new_w / 32) * 32)
 
 
+def image_hw(src) -> tuple[int, int]:
+    """(H, W) of an image path (its header only) or array."""
+    from PIL import Image
+
+    if isinstance(src, np.ndarray):
+        return int(src.shape[0]), int(src.shape[1])
+    try:
+        with Image.open(src) as im:
+            return im.height, im.width
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{src}: cannot read image ({e})") from None
+
+
+def trained_size(path: Path) -> tuple[int, int] | None:
+    """The network size (h, w) a ``kbr train`` checkpoint was trained at (its config's ``data.size``), else None."""
+    try:
+        from train.checkpoints import load_checkpoint
+        from train.export import is_kbr_checkpoint
+    except ImportError:
+        return None
+    if not is_kbr_checkpoint(path):
+        return None
+    cfg = load_checkpoint(path).get("config") or {}
+    size = (cfg.get("data") or {}).get("size") if isinstance(cfg, dict) else None
+    return (int(size[0]), int(size[1])) if size and len(size) == 2 else None
+
+
+def default_sizes(sources: Sequence, spec_size: tuple[int, int] | None = None,
+                  trained: tuple[int, int] | None = None, folder: bool = True) -> list[tuple[int, int]]:
+    """The network input (h, w) of each image when ``--size`` is not given.
+
+    Args:
+        sources: the image paths or arrays.
+        spec_size: the benchmark's KBR size (``eval.targets.DatasetSpec.size``), used for every image.
+        trained: the size a ``kbr train`` checkpoint was trained at (``trained_size``): the benchmark's size is
+            rescaled to its width (a model trained at 64x96 predicts NYUD-v2 at 64x96, not 480x640), and a folder's
+            rule uses its width and height in place of 640 and 384. The KBR models (trained 640 wide) are unchanged.
+        folder: a folder of images (the quickstart rule, ``quickstart_size``, per image) rather than a targets NPZ
+            of an unknown dataset (640 wide keeping each image's aspect, ``eval.targets.default_size``).
+
+    Returns:
+        One (h, w) per source.
+    """
+    from eval.targets import default_size
+
+    if spec_size is not None:
+        hw = default_size(*spec_size, width=trained[1]) if trained and trained[1] != spec_size[1] else spec_size
+        return [tuple(hw)] * len(sources)
+    if folder:
+        kw = {"width": trained[1], "height": trained[0]} if trained else {}
+        return [quickstart_size(*image_hw(x), **kw) for x in sources]
+    return [default_size(*image_hw(x), width=trained[1] if trained else 640) for x in sources]
+
+
 def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Bilinear resize of an (H, W, 3) uint8 image to (h, w)."""
     from PIL import Image
@@ -194,14 +250,15 @@ def _batch(images: Sequence, size: tuple[int, int], resample: str, device: str):
     return torch.cat(out)
 
 
-def predict(model: Callable, images: Sequence, size: tuple[int, int], batch_size: int = 8, device: str = "cpu",
-            progress: Callable[[int], None] | None = None, resample: str = "pil") -> np.ndarray:
+def predict(model: Callable, images: Sequence, size, batch_size: int = 8, device: str = "cpu",
+            progress: Callable[[int], None] | None = None, resample: str = "pil") -> np.ndarray | list[np.ndarray]:
     """Run ``model`` on images resized to ``size``.
 
     Args:
         model: maps (B, 3, h, w) float32 in [0, 1] to (B, 1, h', w') or (B, h', w') disparity.
         images: paths or (H, W, 3) uint8 arrays.
-        size: network input (h, w).
+        size: network input (h, w) for every image, or a list of one (h, w) per image (images of one size are
+            batched together; the output keeps the input order).
         batch_size: images per forward pass.
         device: torch device.
         progress: optional ``progress(n_done)``.
@@ -209,35 +266,73 @@ def predict(model: Callable, images: Sequence, size: tuple[int, int], batch_size
             (``F.interpolate`` bilinear on the float image, as their ``api/quickstart/run.py``).
 
     Returns:
-        (N, h', w') float32 scaled disparity.
+        (N, h', w') float32 scaled disparity; a list of N (h_i', w_i') arrays when the sizes differ.
     """
     import torch
 
-    out = []
+    sizes = [tuple(int(x) for x in s) for s in size] if size and not np.isscalar(size[0]) else [tuple(size)] * len(
+        images)
+    if len(sizes) != len(images):
+        raise ValueError(f"{len(sizes)} sizes for {len(images)} images")
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, hw in enumerate(sizes):
+        groups.setdefault(hw, []).append(i)
+    out: list[np.ndarray | None] = [None] * len(images)
+    done = 0
     with torch.inference_mode():
-        for start in range(0, len(images), batch_size):
-            x = _batch(images[start:start + batch_size], size, resample, device)
-            batch = x
-            y = model(x)
-            if isinstance(y, (tuple, list)):
-                y = y[0]
-            if isinstance(y, dict):
-                y = y["disp"]
-            if y.ndim == 4:
-                if y.shape[1] != 1:
-                    raise ValueError(f"model returned {tuple(y.shape)}: expected (B, 1, H, W) or (B, H, W)")
-                y = y[:, 0]
-            if y.ndim != 3 or y.shape[0] != len(batch):
-                raise ValueError(f"model returned {tuple(y.shape)} for a batch of {len(batch)}")
-            out.append(y.float().cpu().numpy())
-            if progress is not None:
-                progress(start + len(batch))
-    return np.concatenate(out).astype(np.float32)
+        for hw, idx in groups.items():
+            for start in range(0, len(idx), batch_size):
+                chunk = idx[start:start + batch_size]
+                y = _forward(model, _batch([images[i] for i in chunk], hw, resample, device))
+                for i, yi in zip(chunk, y):
+                    out[i] = yi
+                done += len(chunk)
+                if progress is not None:
+                    progress(done)
+    if len({o.shape for o in out}) == 1:
+        return np.stack(out).astype(np.float32)
+    return [o.astype(np.float32) for o in out]
 
 
-def save_preds(path: Path, pred: np.ndarray, **extra) -> Path:
-    """Write a predictions NPZ (``pred`` (N, H, W) float32, plus optional metadata) atomically."""
+def _forward(model: Callable, x) -> np.ndarray:
+    """The model's (B, h', w') float32 disparity for a batch ``x`` (B, 3, h, w)."""
+    y = model(x)
+    if isinstance(y, (tuple, list)):
+        y = y[0]
+    if isinstance(y, dict):
+        y = y["disp"]
+    if y.ndim == 4:
+        if y.shape[1] != 1:
+            raise ValueError(f"model returned {tuple(y.shape)}: expected (B, 1, H, W) or (B, H, W)")
+        y = y[:, 0]
+    if y.ndim != 3 or y.shape[0] != len(x):
+        raise ValueError(f"model returned {tuple(y.shape)} for a batch of {len(x)}")
+    return y.float().cpu().numpy()
+
+
+def save_preds(path: Path, pred, **extra) -> Path:
+    """Write a predictions NPZ atomically: ``pred`` float32 plus optional metadata arrays.
+
+    Args:
+        path: the ``.npz`` to write.
+        pred: (N, H, W) scaled disparity, or a list of N (H_i, W_i) maps of different sizes: then ``pred`` holds them
+            zero-padded at the bottom/right to (N, H_max, W_max) and ``shape`` (N, 2) int holds each true size (the
+            convention of the targets NPZ; ``load_preds`` gives the maps back unpadded).
+        **extra: further arrays stored beside ``pred`` (e.g. ``size``).
+
+    Returns:
+        ``path``.
+    """
+    from eval.targets import stack_padded
+
     path = Path(path)
+    if isinstance(pred, (list, tuple)):
+        maps = [np.asarray(p, dtype=np.float32) for p in pred]
+        if any(m.ndim != 2 for m in maps):
+            raise ValueError(f"pred maps must be (H, W), got {[m.shape for m in maps if m.ndim != 2][0]}")
+        pred, sizes = stack_padded(maps)
+        if len({tuple(x) for x in sizes}) > 1:
+            extra["shape"] = sizes
     pred = np.asarray(pred, dtype=np.float32)
     if pred.ndim != 3:
         raise ValueError(f"pred must be (N, H, W), got {pred.shape}")
@@ -248,17 +343,28 @@ def save_preds(path: Path, pred: np.ndarray, **extra) -> Path:
     return path
 
 
-def load_preds(path: Path) -> np.ndarray:
-    """Read ``pred`` from a predictions NPZ."""
+def load_preds(path: Path) -> np.ndarray | list[np.ndarray]:
+    """Read ``pred`` from a predictions NPZ: (N, H, W), or a list of N (H_i, W_i) maps when it holds ``shape``.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not a predictions NPZ (one line naming the file and what is wrong).
+    """
+    from eval.targets import read_npz_array
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such predictions file")
-    from eval.targets import read_npz_array
-
     pred = read_npz_array(path, "pred", "predictions NPZ").astype(np.float32)
     if pred.ndim != 3:
         raise ValueError(f"{path}: pred must be (N, H, W), got {pred.shape}")
-    return pred
+    with np.load(path, allow_pickle=False) as z:
+        shape = z["shape"] if "shape" in z.files else None
+    if shape is None:
+        return pred
+    if shape.shape != (len(pred), 2) or (shape > np.array(pred.shape[1:])).any() or (shape < 1).any():
+        raise ValueError(f"{path}: shape must be ({len(pred)}, 2) sizes within {pred.shape[1:]}, got {shape.tolist()}")
+    return [p[:h, :w] for p, (h, w) in zip(pred, shape.tolist())]
 
 
 def write_viz(folder: Path, images: Iterable, pred: np.ndarray, names: Sequence[str] | None = None,

@@ -8,6 +8,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from eval.metrics import CLOUD_MAX_POINTS
 
 LOG_EVERY_S = 30.0  # off a terminal, a progress line at most this often (plus the first and the last update)
@@ -95,10 +97,13 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         ckpt: the model file (any loader registered in ``eval.predict``).
         input_: a folder of images (sorted by name) or a targets NPZ holding ``images``.
         out: the predictions NPZ to write.
-        size: network input (H, W); default for a targets NPZ: the dataset's KBR size (else 640 wide keeping the
-            aspect ratio), resized as the authors' evaluation datasets do (PIL bilinear on the 8-bit image); for a
-            folder: the size rule of the authors' ``api/quickstart/run.py`` (``eval.predict.quickstart_size``),
-            resized as it does (torch bilinear on the float image).
+        size: network input (H, W) for every image; default (``eval.predict.default_sizes``) for a targets NPZ: the
+            dataset's KBR size (else 640 wide keeping each image's aspect ratio), resized as the authors' evaluation
+            datasets do (PIL bilinear on the 8-bit image); for a folder: each image at the size rule of the
+            authors' ``api/quickstart/run.py`` (``eval.predict.quickstart_size``: landscape 640 wide, portrait 384
+            high), resized as it does (torch bilinear on the float image). Our own checkpoints scale these rules
+            to the size they were trained at (``data.size``). Mixed sizes are saved padded with ``shape``
+            (``eval.predict.save_preds``); ``size`` in the NPZ is (2,) or, mixed, (N, 2).
         viz: if given, write input | colourised depth PNGs into this folder.
         batch_size: images per forward pass.
         device: ``auto`` (a GPU when there is one), ``cpu`` or ``cuda[:N]``.
@@ -110,26 +115,24 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         FileNotFoundError: a missing model or input.
         ValueError: an input that is neither a folder nor a targets NPZ with images.
     """
-    from eval.predict import load_model, predict, quickstart_size, read_image, save_preds, write_viz
+    from eval.predict import default_sizes, load_model, predict, save_preds, trained_size, write_viz
 
     device = resolve_device(device)
     sources, names, targets = _inputs(input_)
     resample = "pil" if targets is not None else "torch"
     if size is None:
         spec = targets.spec if targets is not None else None
-        if spec:
-            size = spec.size
-        elif targets is not None:
-            from eval.targets import default_size
-
-            size = default_size(*read_image(sources[0]).shape[:2])
-        else:
-            size = quickstart_size(*read_image(sources[0]).shape[:2])
+        trained = trained_size(ckpt) if Path(ckpt).is_file() else None
+        sizes = default_sizes(sources, spec.size if spec else None, trained, folder=targets is None)
+    else:
+        sizes = [tuple(size)] * len(sources)
     model = load_model(ckpt, device)
     bar, update = _progress(len(sources), "predict")
     with bar:
-        pred = predict(model, sources, size, batch_size=batch_size, device=device, progress=update, resample=resample)
-    save_preds(out, pred, size=size)
+        pred = predict(model, sources, sizes, batch_size=batch_size, device=device, progress=update,
+                       resample=resample)
+    uniform = len(set(sizes)) == 1
+    save_preds(out, pred, size=np.asarray(sizes[0] if uniform else sizes, dtype=np.int32))
     if viz is not None:
         write_viz(viz, sources, pred, names)
     return out

@@ -239,7 +239,7 @@ def score(preds: np.ndarray, targets: Targets, cfg: ScoreConfig, progress=None, 
     """Score all predictions; the mean of each metric over the scored images.
 
     Args:
-        preds: (N, h, w) scaled disparity, in the order of ``targets``.
+        preds: (N, h, w) scaled disparity, in the order of ``targets``, or a list of N (h_i, w_i) maps.
         targets: the loaded targets.
         cfg: the protocol.
         progress: optional callable ``progress(i)`` after each image (``i``: its index), in order.
@@ -258,9 +258,14 @@ def score(preds: np.ndarray, targets: Targets, cfg: ScoreConfig, progress=None, 
         EvalWarning: when images are skipped for lack of valid pixels, a fit was degenerate, or the point cap
         raised the point-cloud stride of some images.
     """
-    preds = np.asarray(preds)
-    if preds.ndim != 3:
-        raise ValueError(f"pred must be (N, h, w), got {preds.shape}")
+    if isinstance(preds, (list, tuple)):  # maps of different sizes (eval.predict.load_preds)
+        preds = [np.asarray(p) for p in preds]
+        if any(p.ndim != 2 for p in preds):
+            raise ValueError("pred maps must be (h, w)")
+    else:
+        preds = np.asarray(preds)
+        if preds.ndim != 3:
+            raise ValueError(f"pred must be (N, h, w), got {preds.shape}")
     if len(preds) != len(targets):
         raise ValueError(f"{len(preds)} predictions for {len(targets)} targets")
     if cfg.cloud and targets.K is None:

@@ -106,3 +106,45 @@ def test_folder_inputs_resize_as_the_quickstart(tmp_path, scene):
     assert np.allclose(tch[0], ref, atol=1e-6) and not np.allclose(pil[0], ref, atol=1e-3)
     with pytest.raises(ValueError, match="resample"):
         predict(first, [img], (24, 40), resample="cv2")
+
+
+def test_a_folder_of_mixed_sizes_predicts_each_at_its_own_size(tmp_path, tiny_model, scene):
+    from typer.testing import CliRunner
+
+    from eval.runner import run_score
+    from eval.targets import save_targets
+    from kbr import app
+
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    Image.fromarray(np.zeros((200, 330, 3), np.uint8)).save(folder / "a_landscape.png")
+    Image.fromarray(np.zeros((330, 200, 3), np.uint8)).save(folder / "b_portrait.png")
+    Image.fromarray(np.zeros((210, 340, 3), np.uint8)).save(folder / "c_landscape.png")
+    res = CliRunner().invoke(app, ["eval", "predict", str(tiny_model), str(folder), "--out", str(tmp_path / "p.npz")])
+    assert res.exit_code == 0, res.output
+    with np.load(tmp_path / "p.npz") as z:  # padded to the largest, the true sizes in `shape`
+        assert z["pred"].shape == (3, 384, 640) and z["shape"].tolist() == [[384, 640], [384, 224], [384, 640]]
+        assert z["size"].tolist() == [[384, 640], [384, 224], [384, 640]]
+        assert (z["pred"][1, :, 224:] == 0).all()
+    pred = load_preds(tmp_path / "p.npz")
+    assert [p.shape for p in pred] == [(384, 640), (384, 224), (384, 640)] and (pred[1] > 0).all()
+    # scoring takes the maps at their own sizes
+    depth = [np.full((200, 330), 5.0, np.float32), np.full((330, 200), 5.0, np.float32),
+             np.full((210, 340), 5.0, np.float32)]
+    save_targets(tmp_path / "t.npz", depth, np.eye(3), cloud=False)
+    assert run_score(tmp_path / "p.npz", tmp_path / "t.npz", align="median")["n_scored"] == 3
+    # one size for all when the folder agrees: a plain (N, H, W) array, no `shape`
+    save_preds(tmp_path / "u.npz", [np.ones((4, 6)), np.ones((4, 6))])
+    with np.load(tmp_path / "u.npz") as z:
+        assert z["pred"].shape == (2, 4, 6) and "shape" not in z.files
+
+
+def test_our_checkpoints_default_to_the_size_they_were_trained_at():
+    from eval.predict import default_sizes, trained_size
+
+    img = np.zeros((480, 640, 3), np.uint8)
+    assert default_sizes([img], (480, 640)) == [(480, 640)]  # NYUD-v2 as the authors predict it
+    assert default_sizes([img], (480, 640), trained=(64, 96)) == [(64, 96)]  # a `tiny` model: its data.size
+    assert default_sizes([img], (192, 640), trained=(384, 640)) == [(192, 640)]  # KBR (640 wide): unchanged
+    assert default_sizes([img, img[:, :300]], trained=(64, 96)) == [(64, 96), (64, 32)]  # the quickstart rule, scaled
+    assert trained_size(__file__) is None  # not a checkpoint of ours
