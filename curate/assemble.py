@@ -12,7 +12,7 @@ import numpy as np
 import pyarrow as pa
 
 from curate.config import CurateConfig
-from curate.frames import DONE, verify
+from curate.frames import DONE, FAILED, verify
 from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_table
 from curate.intrinsics.camera import DISTORTION
 from curate.intrinsics.resolve import camera
@@ -28,12 +28,15 @@ def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:
     row, rec = p.row, p.rec
     status, error = p.status, p.error
     if status == OK:
-        if not done:
-            status, error = "not_extracted", "download ok, frames not extracted yet"
-        elif done.get("key") != p.params.key():
-            status, error = "stale", "frames were made with other parameters: run `kbr curate frames`"
-        else:
+        failed = read_json(cfg.data_dir / "frames" / row.video_id / FAILED)  # the last try, when it kept nothing
+        if done and done.get("key") == p.params.key():
             status, error = done["status"], done["error"]
+        elif isinstance(failed, dict) and failed.get("key") == p.params.key():
+            status, error = failed["status"], failed["error"]
+        elif not done:
+            status, error = "not_extracted", "download ok, frames not extracted yet"
+        else:
+            status, error = "stale", "frames were made with other parameters: run `kbr curate frames`"
     params = p.params or cfg.frame_params(row, "")
     cam = camera(cfg.root, cfg.dataset, cfg.kind, row.video_id, rec.get("width"), rec.get("height"))
     return {

@@ -30,7 +30,7 @@ app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests
 
 Opt = typer.Option
 BASE = {
-    "root": (Annotated[Path, Opt("--root", help="data root")], Path("data")),
+    "root": (Annotated[str, Opt("--root", help="data root")], "data"),  # text: '' must not pass as '.'
     "jobs": (Annotated[int, Opt("--jobs", "-j", **bounds("--jobs"),
                                 help="videos processed in parallel (local executor: processes)")], 1),
     "kind": (Annotated[str | None, Opt("--kind", help="slowtv or cribstv; default: cribstv when the manifest's "
@@ -137,10 +137,14 @@ def _with(*groups: dict):
 
     def wrap(fn):
         @functools.wraps(fn)
-        def command(manifest: Path, **opts):
+        def command(ctx: typer.Context, manifest: Path, **opts):
+            sources = {n: ctx.get_parameter_source(n) for n in opts}  # what the user typed (`_as_curated`)
+            opts["_given"] = frozenset(n for n, src in sources.items() if src and src.name not in
+                                       ("DEFAULT", "DEFAULT_MAP"))
             return fn(manifest, opts)
 
-        params = [inspect.Parameter("manifest", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+        params = [inspect.Parameter("ctx", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context),
+                  inspect.Parameter("manifest", inspect.Parameter.POSITIONAL_OR_KEYWORD,
                                     annotation=Annotated[Path, typer.Argument(help="manifest CSV; its file stem "
                                                                               "names the dataset")])]
         for group in groups:
@@ -243,16 +247,45 @@ def _exit_status(rows: list, cfg, stages: tuple[str, ...], s: dict) -> int:
     return 0 if ok == len(rows) else 1
 
 
-def _config(manifest: Path, o: dict):
+def _as_curated(manifest: Path, o: dict, rows) -> dict:
+    """`o` with each frame option not on the command line set to the value ROOT/<dataset> was curated with.
+
+    So a run that does not take (or was not given) the frame options rebuilds the same index (`curate.curated`).
+    """
+    from curate.config import DEFAULT_TRIM_S, ConfigError, check_root, default_kind
+    from curate.curated import curated_options
+
+    try:
+        root = check_root(o["root"])
+    except ConfigError as e:
+        raise _fail(str(e)) from None
+    given = o.pop("_given", None)
+    o = {**o, "root": root}
+    if given is None:  # not from the command line: every value counts as given
+        return o
+    stored = curated_options(root / manifest.stem, rows)
+    if "trim_s" in given:  # it sets the ends not given on their own
+        stored = {k: v for k, v in stored.items() if k not in ("trim_start_s", "trim_end_s")}
+    kept = {k: v for k, v in stored.items() if k in o and k not in given}
+    default = {**o, "trim_start_s": DEFAULT_TRIM_S, "trim_end_s": DEFAULT_TRIM_S, "kind": default_kind(manifest)}
+    shown = [f"{_option(k)} {v}" for k, v in kept.items() if v != default.get(k) and k != "rejects"]
+    if shown:
+        typer.echo(f"using the frame options {root / manifest.stem} was curated with: {' '.join(shown)}", err=True)
+    return {**o, **kept}
+
+
+def _config(manifest: Path, o: dict, rows=()):
     """Parse every option group into a CurateConfig (defaults for groups a command does not take).
 
-    Only parsing happens here; `CurateConfig` checks the values itself.
+    Only parsing happens here; `CurateConfig` checks the values itself. Frame options not given take the values
+    the dataset was curated with (`_as_curated`).
     """
     from curate.config import DEFAULT_TRIM_S, ConfigError, CurateConfig, default_kind, fps_text
     from curate.intrinsics.plan import IntrinsicsParams
     from curate.shots.detect import DetectParams, Thresholds
 
     o = {**{k: v for g in (BASE, EXEC, FRAMES, SHOTS, COLMAP, FORCE) for k, (_, v) in g.items()}, **o}
+    o = _as_curated(manifest, o, rows)
     _check_numbers(o)
     trim = o["trim_s"] if o["trim_s"] is not None else DEFAULT_TRIM_S
     start = o["trim_start_s"] if o["trim_start_s"] is not None else trim
@@ -283,7 +316,7 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
     from curate.util import LockError
 
     rows = _load(manifest)
-    cfg = _config(manifest, opts)
+    cfg = _config(manifest, opts, rows)
     _writable(cfg)
     outcome: dict = {}
     try:

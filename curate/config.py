@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -20,23 +19,28 @@ from curate.frames import FrameParams, params_options
 from curate.intrinsics.plan import IntrinsicsParams
 from curate.manifest import SAFE_NAME, ManifestRow
 from curate.shots.detect import DETECTORS, DetectParams, ShotTask, Thresholds
+from curate.util import redact_url
 
 KINDS = ("slowtv", "cribstv")
 IMAGE_FORMATS = ("jpg", "png")
 DEFAULT_TRIM_S = 300.0  # SlowTV: 5 min trimmed at each end (the authors' curation)
 
 
-def redact_url(text: str) -> str:
-    """``text`` with the password of any ``scheme://user:password@host`` in it replaced by ``***``.
-
-    ``index/config.json`` is world-readable in folders people share: a ``--proxy`` with credentials must not
-    land there.
-    """
-    return re.sub(r"(\w[\w+.-]*://[^/@:\s]*):[^/@\s]*@", r"\1:***@", text)
+MAX_FPS = 1000.0  # a sampling grid faster than any camera: the grid of a long video would not fit in memory
 
 
 class ConfigError(ValueError):
     """A setting of the run is invalid; the message is one line naming the option."""
+
+
+def check_root(text: str | Path) -> Path:
+    """``--root`` as a path; raises `ConfigError` for an empty one ('' would mean the current folder) or a NUL."""
+    text = str(text)
+    if not text.strip():
+        raise ConfigError("--root '': give a folder (use --root . for the current one)")
+    if "\0" in text:
+        raise ConfigError(f"--root {text!r}: holds a NUL character")
+    return Path(text)
 
 
 def default_kind(manifest: Path) -> str:
@@ -140,11 +144,18 @@ class CurateConfig:
             fps = math.nan
         if not (math.isfinite(fps) and fps > 0):
             raise ConfigError(f"--fps {self.fps!r}: must be a positive number")
+        if fps > MAX_FPS:
+            raise ConfigError(f"--fps {self.fps}: must be at most {MAX_FPS:g} (frames a second on the sampling grid)")
         if self.rejects is not None and not Path(self.rejects).is_file():
             raise ConfigError(f"--rejects {self.rejects}: no such file")
-        for option, value in (("--trim-start-s", self.trim_start_s), ("--trim-end-s", self.trim_end_s)):
-            if not (math.isfinite(value) and value >= 0):
+        for option, name in (("--trim-start-s", "trim_start_s"), ("--trim-end-s", "trim_end_s")):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and
+                                                                                      value >= 0):
                 raise ConfigError(f"{option} {value}: must be a finite number of seconds >= 0")
+            object.__setattr__(self, name, float(value) + 0.0)  # -0 and 0 (and 2 and 2.0) are one trim
+        if not str(self.root).strip() or "\0" in str(self.root):
+            raise ConfigError(f"--root {str(self.root)!r}: give a folder without NUL characters")
         if not SAFE_NAME.match(self.dataset):
             raise ConfigError(f"dataset name {self.dataset!r} (the manifest's file stem) is not a safe folder name "
                               "(1-64 of A-Z a-z 0-9 . _ -, not starting with '.')")

@@ -23,6 +23,7 @@ from rich.console import Console
 
 from curate.download.limiter import DownloadLimiter, Limits
 from curate.status import CRASHED, LOST, StageResult
+from curate.util import die_with_parent, release_inherited_locks
 
 GiB = 1 << 30
 EXECUTORS = ("local", "ray")
@@ -158,6 +159,17 @@ class _Manager(BaseManager):
     pass
 
 
+def _worker_init(parent: int) -> None:
+    """Pool worker start: die with the driver, keep the run lock (`curate.util.die_with_parent`)."""
+    die_with_parent(parent)
+
+
+def _helper_init(parent: int) -> None:
+    """The limiter's manager process: die with the driver, and never hold the run lock."""
+    release_inherited_locks()
+    die_with_parent(parent)
+
+
 _Manager.register("Limiter", DownloadLimiter)
 
 
@@ -165,7 +177,8 @@ class LocalExecutor:
     """``jobs`` processes on this machine (jobs=1: in this process).
 
     A worker process that dies breaks the whole pool, and nothing tells which task killed it; so the
-    tasks that had not finished are run again in a fresh pool, up to `retries` times, as Ray would.
+    tasks that had not finished are run again in a fresh pool, up to `retries` times, as Ray would. Workers die
+    with the driver (kill -9 included) and hold the run lock while they live (`curate.util.die_with_parent`).
     """
 
     name = "local"
@@ -188,7 +201,7 @@ class LocalExecutor:
                 self._limiter = DownloadLimiter(self.limits)
             else:
                 self._manager = _Manager()
-                self._manager.start()
+                self._manager.start(_helper_init, (os.getpid(),))
                 self._limiter = self._manager.Limiter(self.limits)
         return self._limiter
 
@@ -205,7 +218,7 @@ class LocalExecutor:
         todo, error = list(range(len(tasks))), ""
         for _ in range(self.retries + 1):
             broken = []
-            with ProcessPoolExecutor(max_workers=self.jobs) as pool:
+            with ProcessPoolExecutor(max_workers=self.jobs, initializer=_worker_init, initargs=(os.getpid(),)) as pool:
                 futures = {pool.submit(fn, tasks[i]): i for i in todo}
                 for fut in as_completed(futures):
                     i = futures[fut]

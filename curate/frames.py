@@ -32,11 +32,13 @@ import pyarrow.parquet as pq
 from curate.index import FRAME_PART
 from curate.sampling import exact, grid_window, kept_blocks, shot_blocks
 from curate.status import OK, RERUN, StageResult
-from curate.util import atomic_write_json, commit, read_json, tmp_name
+from curate.util import TMP_MARK, atomic_write_json, commit, fsync_dir, read_json, tmp_name
 from curate.video import VideoError, duration, sample_displayed, upright, upright_size
 
 DONE = "_done.json"
 PART = "_frames.parquet"
+FAILED = "_failed.json"  # the last extraction failed (damaged source): the committed frames beside it are kept
+DAMAGED = "_damaged.json"  # images that do not decode (`kbr curate verify`): the video is redone by the next run
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,10 @@ def verify(out_dir: Path, root: Path, done: dict | None = None) -> tuple[pa.Tabl
         return None, f"{PART} lacks the columns {', '.join(missing)}"
     if done is not None and part.num_rows != done.get("n_frames"):
         return None, f"{PART} lists {part.num_rows} images, {DONE} says {done.get('n_frames')}"
+    damaged = read_json(out_dir / DAMAGED)
+    if isinstance(damaged, dict) and damaged.get("images"):
+        bad = damaged["images"]
+        return None, f"{len(bad)} of {part.num_rows} images do not decode (first: {bad[0]}; `kbr curate verify`)"
     bad = []
     for rel in part.column("path").to_pylist():
         try:
@@ -142,7 +148,8 @@ def _encode(frame, path: Path, params: FrameParams) -> None:
     tmp.replace(path)
 
 
-def _write_images(task: FrameTask, info: dict | None = None) -> list[dict]:
+def _write_images(task: FrameTask, dest: Path, info: dict | None = None) -> list[dict]:
+    """Write the kept images under `dest` (the staging folder); the rows name them where they will be."""
     p = task.params
     fps = exact(p.fps)
     if p.kind == "cribstv":
@@ -157,7 +164,7 @@ def _write_images(task: FrameTask, info: dict | None = None) -> list[dict]:
         try:
             for tick, t_src, frame in sample_displayed(task.source, blocks, seek=task.seek,
                                                       min_seek_gap_s=task.min_seek_gap_s, info=info):
-                seg_dir = task.out_dir / f"{tick.segment:04d}"
+                seg_dir = dest / f"{tick.segment:04d}"
                 if tick.segment not in made_dirs:
                     seg_dir.mkdir(parents=True, exist_ok=True)
                     made_dirs.add(tick.segment)
@@ -166,13 +173,44 @@ def _write_images(task: FrameTask, info: dict | None = None) -> list[dict]:
                 while len(in_flight) > 4 * max(1, task.encode_threads):
                     in_flight.popleft().result()
                 width, height = upright_size(frame)  # as stored: turned the way a player shows it
+                final = task.out_dir / seg_dir.name / path.name
                 rows.append({"video_id": task.video_id, "segment": tick.segment, "frame": tick.frame,
-                             "time_s": float(t_src), "path": path.relative_to(task.root).as_posix(),
+                             "time_s": float(t_src), "path": final.relative_to(task.root).as_posix(),
                              "width": width, "height": height})
         finally:
             for fut in in_flight:
                 fut.result()
     return rows
+
+
+def staging(out_dir: Path) -> Path:
+    """Where a video's frames are extracted before they replace ``out_dir`` (``frames/.tmp-<video_id>``)."""
+    return out_dir.with_name(f"{TMP_MARK}{out_dir.name}")
+
+
+def _swap(stage: Path, out_dir: Path) -> None:
+    """Put the complete extraction `stage` in place of `out_dir` (two renames; the old folder goes after)."""
+    trash = out_dir.with_name(f"{TMP_MARK}old-{out_dir.name}")
+    shutil.rmtree(trash, ignore_errors=True)
+    if out_dir.exists():
+        os.replace(out_dir, trash)
+    os.replace(stage, out_dir)
+    fsync_dir(out_dir.parent)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+def _commit(stage: Path, task: FrameTask, rows: list[dict], marker: dict) -> None:
+    """Write the part file and then the marker into `stage`, and swap it in."""
+    tmp = tmp_name(stage / PART)
+    pq.write_table(pa.Table.from_pylist(rows, schema=FRAME_PART), tmp)
+    commit(tmp, stage / PART)
+    atomic_write_json(stage / DONE, marker)
+    _swap(stage, task.out_dir)
+
+
+def _kept_earlier(done: dict | None) -> int:
+    """How many committed images a failed extraction must leave in place (0: none)."""
+    return int(done.get("n_frames") or 0) if done and done.get("status") == OK else 0
 
 
 def extract_video(task: FrameTask) -> StageResult:
@@ -183,10 +221,18 @@ def extract_video(task: FrameTask) -> StageResult:
     timestamps were out of order and repaired (`curate.video`; None unless ``ok``).
     The caller decides whether other parameters may replace committed frames (`curate.pipeline` asks the
     user first); here a marker with another key is simply redone.
+
+    Frames are extracted into `staging` and swapped in only when the extraction ended (ok, too short, no
+    shots): a source found damaged (``corrupt``) or a full disk (``io_error``) leaves the committed frames
+    as they were, and the failure is kept beside them in ``_failed.json`` (`FAILED`) for the index to report.
     """
     result = {"video_id": task.video_id, "status": "ok", "error": None, "n_frames": 0, "cached": False,
               "repaired": None}
     key = task.params.key()
+    stage = staging(task.out_dir)
+    staged = read_json(stage / DONE)
+    if isinstance(staged, dict) and staged.get("key") == key:  # complete, killed before the swap
+        _swap(stage, task.out_dir)
     done = read_json(task.out_dir / DONE)
     done = done if isinstance(done, dict) and "status" in done else None
     if done and done.get("key") == key and done["status"] not in RERUN:
@@ -199,11 +245,11 @@ def extract_video(task: FrameTask) -> StageResult:
         result["repaired"] = problem
     elif done is None and (task.out_dir / PART).exists():
         result["repaired"] = f"{DONE} is missing or unreadable"
-    shutil.rmtree(task.out_dir, ignore_errors=True)  # other parameters, damaged or a killed run: start clean
-    task.out_dir.mkdir(parents=True)
+    shutil.rmtree(stage, ignore_errors=True)  # what a killed run left
     info: dict = {}  # ts_repaired: whether the decoder's timestamps needed repair (curate.video)
     try:
-        rows = _write_images(task, info)
+        stage.mkdir(parents=True)
+        rows = _write_images(task, stage, info)
         if not rows and task.params.kind == "cribstv":
             result.update(status="no_shots", error="no shot passed the filters")
         elif not rows:
@@ -213,16 +259,25 @@ def extract_video(task: FrameTask) -> StageResult:
         result.update(status="corrupt", error=str(e))
         rows = []
     except OSError as e:  # disk full, permissions: not the video's fault, so not cached
+        shutil.rmtree(stage, ignore_errors=True)
         return {**result, "status": "io_error", "error": f"{type(e).__name__}: {e}"}
-    if result["status"] != "ok":
-        shutil.rmtree(task.out_dir, ignore_errors=True)
-        task.out_dir.mkdir(parents=True)
-    table = pa.Table.from_pylist(rows, schema=FRAME_PART)
-    tmp = tmp_name(task.out_dir / PART)
-    pq.write_table(table, tmp)
-    commit(tmp, task.out_dir / PART)
+    if result["status"] == "corrupt" and (n := _kept_earlier(done)):
+        shutil.rmtree(stage, ignore_errors=True)
+        result["error"] += (f" (the source is damaged; the {n} frames extracted earlier are kept in "
+                            f"frames/{task.video_id} until it is restored or replaced)")
+        try:
+            atomic_write_json(task.out_dir / FAILED, {"key": key, **result})
+        except OSError:
+            pass  # the result row says it all the same
+        return result
+    if result["status"] != OK:
+        rows = []
     result["n_frames"] = len(rows)
     result["ts_repaired"] = info.get("ts_repaired") if result["status"] == OK else None
     options = dict(task.options) or params_options(asdict(task.params))
-    atomic_write_json(task.out_dir / DONE, {"key": key, "params": asdict(task.params), "options": options, **result})
+    try:
+        _commit(stage, task, rows, {"key": key, "params": asdict(task.params), "options": options, **result})
+    except OSError as e:
+        shutil.rmtree(stage, ignore_errors=True)
+        return {**result, "status": "io_error", "error": f"{type(e).__name__}: {e}", "n_frames": 0}
     return result

@@ -18,11 +18,12 @@ import re
 import socket
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import parse_qs, urlparse
+from urllib.parse import parse_qs, unquote, urlparse
 
 REQUIRED = ("video_id", "category")
 OPTIONAL = ("url", "path", "subcategory", "seq", "trim_start_s", "trim_end_s")
 SAFE_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+CONTROL = re.compile(r"[\x00-\x08\x0a-\x1f\x7f]")  # line breaks, NUL and the like (a tab is left to strip)
 SAFE_NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}$")  # a dataset name (the manifest's stem): a folder
 YOUTUBE_ID = re.compile(r"^[A-Za-z0-9_-]{11}$")
 YOUTUBE_HOSTS = {"youtube.com", "www.youtube.com", "m.youtube.com", "music.youtube.com", "youtu.be"}
@@ -79,15 +80,34 @@ def _number(value: str, field: str) -> tuple[float | None, str | None]:
         return None, f"{field} {value!r} is not a number"
     if not (math.isfinite(x) and x >= 0):  # refuses NaN and inf too
         return None, f"{field} {value!r} must be >= 0 and finite"
-    return x, None
+    return x + 0.0, None  # -0 is 0
+
+
+def _embedded_ipv4(ip: ipaddress.IPv6Address) -> ipaddress.IPv4Address | None:
+    """The IPv4 address an IPv6 one carries: mapped, compatible (``::a.b.c.d``), NAT64, 6to4 or Teredo."""
+    n = int(ip)
+    if ip.ipv4_mapped is not None:
+        return ip.ipv4_mapped
+    if n >> 32 == 0 and n > 1:  # IPv4-compatible ::a.b.c.d (deprecated, still routed by some stacks)
+        return ipaddress.IPv4Address(n & 0xFFFFFFFF)
+    if ip in ipaddress.ip_network("64:ff9b::/96") or ip in ipaddress.ip_network("64:ff9b:1::/48"):  # NAT64
+        return ipaddress.IPv4Address(n & 0xFFFFFFFF)
+    if ip.sixtofour is not None:
+        return ip.sixtofour
+    if ip.teredo is not None:
+        return ip.teredo[1]
+    return None
 
 
 def link_local(host: str) -> bool:
     """True when `host` is a link-local IP address (169.254.0.0/16, fe80::/10), in any form a resolver takes.
 
-    IPv4 is parsed as ``inet_aton`` does (``2852039166`` and ``0xa9.0xfe.0xa9.0xfe`` are 169.254.169.254);
-    IPv4-mapped IPv6 counts by its IPv4 address. Host names are not resolved.
+    IPv4 is parsed as ``inet_aton`` does (``2852039166`` and ``0xa9.0xfe.0xa9.0xfe`` are 169.254.169.254), after
+    percent-decoding and without a trailing dot (``169.254.169.254.``); an IPv6 address that carries an IPv4
+    one (mapped, ``::169.254.x.x``, NAT64 ``64:ff9b::``, 6to4, Teredo) counts by that IPv4 address. Host names
+    are not resolved.
     """
+    host = unquote(host).strip().removesuffix(".").strip("[]")
     try:
         ip: ipaddress.IPv4Address | ipaddress.IPv6Address = ipaddress.IPv4Address(socket.inet_aton(host))
     except (OSError, ValueError):
@@ -95,28 +115,48 @@ def link_local(host: str) -> bool:
             ip = ipaddress.ip_address(host)
         except ValueError:
             return False
-    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
-        ip = ip.ipv4_mapped
+    if isinstance(ip, ipaddress.IPv6Address):
+        ip = _embedded_ipv4(ipaddress.IPv6Address(int(ip))) or ip
     return ip.is_link_local
+
+
+def url_host(url: str) -> tuple[str | None, str | None]:
+    """``(host, None)`` of a well-formed URL, else ``(None, why)``: one line, never an exception."""
+    try:
+        parts = urlparse(url)
+        host, _ = parts.hostname, parts.port  # both raise ValueError on a malformed netloc
+    except ValueError as e:
+        return None, f"url {url!r} is not a valid URL ({e})"
+    if not host:
+        return None, f"url {url!r} has no host"
+    return host, None
 
 
 def parse_row(raw: dict[str, str], line: int, base: Path) -> tuple[ManifestRow | None, list[str]]:
     """Validate one CSV record. Returns the row (None when refused) and the reasons it was refused."""
     get = {k: (raw.get(k) or "").strip() for k in REQUIRED + OPTIONAL}
     errors: list[str] = []
+    for k in REQUIRED + OPTIONAL:  # a quoted field over two lines, a NUL: never silently joined or passed on
+        if CONTROL.search(raw.get(k) or ""):
+            errors.append(f"{k} {raw[k]!r} holds a line break or control character")
+    if errors:
+        return None, errors
     vid = get["video_id"]
-    if not SAFE_ID.match(vid):
+    if not SAFE_ID.fullmatch(vid):
         errors.append(f"video_id {vid!r} is not a safe file name (1-64 of A-Z a-z 0-9 _ -)")
     if not get["category"]:
         errors.append("category is empty")
     url, path = get["url"] or None, get["path"] or None
     if bool(url) == bool(path):
         errors.append("give exactly one of url or path")
+    host, bad_url = url_host(url) if url else (None, None)
     if url:
-        scheme = urlparse(url).scheme.lower()
-        if scheme not in ("http", "https"):
+        scheme = urlparse(url).scheme.lower() if not bad_url else ""
+        if bad_url:
+            errors.append(bad_url)
+        elif scheme not in ("http", "https"):
             errors.append(f"url scheme {scheme or '(none)'!r} is not http or https")
-        elif link_local(urlparse(url).hostname or ""):
+        elif link_local(host or ""):
             errors.append(f"url {url!r} points to a link-local address (169.254.0.0/16, fe80::/10: cloud "
                           "metadata services): refused")
         else:
@@ -180,7 +220,7 @@ def read_manifest(path: str | Path) -> list[ManifestRow]:
         raise ManifestError([f"{path}:{line}: not UTF-8 text (byte 0x{data[e.start]:02x}); save the manifest as "
                              "UTF-8"]) from None
     # lines starting with '#' are comments (the CribsTV template rows); line numbers stay the file's own
-    numbered = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
+    numbered = [(i, ln) for i, ln in enumerate(text.splitlines(keepends=True), start=1)  # a quoted line break stays
                 if ln.strip() and not ln.lstrip().startswith("#")]
     if not numbered:
         raise ManifestError([f"{path}: manifest is empty"])

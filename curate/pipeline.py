@@ -13,6 +13,7 @@ the config says ``force``: nothing curated is deleted unasked.
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -25,7 +26,7 @@ from curate.config import CurateConfig
 from curate.download.fetch import DownloadTask, fetch_video, invalidate
 from curate.download.limiter import Limits
 from curate.executor import STAGES, Executor, ExecutorError, LocalExecutor, RayOptions, StageResult, T, console
-from curate.frames import DONE, FrameTask, extract_video, params_options, verify
+from curate.frames import DONE, FAILED, FrameTask, extract_video, params_options, verify
 from curate.index import index_dir
 from curate.intrinsics import colmap
 from curate.intrinsics.estimate import IntrinsicsTask, estimate_video, read_frames
@@ -115,7 +116,7 @@ def frames_stage(rows: list[ManifestRow], cfg: CurateConfig, ex: Executor) -> li
     results = _run_decoding(extract_video, todo, cfg, ex, "frames")
     for task, res in zip(todo, results):
         if res["status"] in RERUN:  # extract_video redoes it next run; the index shows why it is missing
-            _mark(task.out_dir / DONE, res, {"key": task.params.key(), "n_frames": 0})
+            _mark(task.out_dir / FAILED, res, {"key": task.params.key(), "n_frames": 0})
     return results
 
 
@@ -279,6 +280,8 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
             raise OptionsChanged(lines)
         for folder in (cfg.videos_dir, index_dir(cfg.root, cfg.dataset), cfg.data_dir / "report"):
             sweep_tmp(folder)  # leftovers of dead runs (we hold the lock); frame folders are swept per video
+        for trash in (cfg.data_dir / "frames").glob(".tmp-old-*"):  # replaced frames a killed run did not delete
+            shutil.rmtree(trash, ignore_errors=True)
         repaired: list[dict] = []
         if work:
             ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits, cfg.worker_retries, gpu_probe)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import socket
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -15,6 +17,15 @@ from typing import Any
 
 TMP_MARK = ".tmp-"
 LOCK = ".lock"  # ``<root>/<dataset>/.lock``: held (flock) by the one run working on that dataset
+
+
+def redact_url(text: str) -> str:
+    """``text`` with the password of any ``scheme://user:password@host`` in it replaced by ``***``.
+
+    Records, indexes and ``index/config.json`` are world-readable in folders people share: a URL or ``--proxy``
+    with credentials must not land there.
+    """
+    return re.sub(r"(\w[\w+.-]*://[^/@:\s]*):[^/@\s]*@", r"\1:***@", text)
 
 
 def tmp_name(path: Path) -> Path:
@@ -138,10 +149,17 @@ class LockHeld(LockError):
     """Another run holds the dataset's lock."""
 
 
-_HELD: set[int] = set()  # lock descriptors of this process; a forked worker closes its copies
+_HELD: set[int] = set()  # lock descriptors of this process
 
 
-def _close_held_in_child() -> None:
+# A forked pool worker keeps its copy of the lock descriptor: flock belongs to the open file, so the lock stays
+# held while the driver *or any of its workers* lives, and a rerun cannot start beside a worker of a killed run.
+# Workers die with their driver (`die_with_parent`); a helper process that writes nothing (the download limiter's
+# manager) lets go of its copy (`release_inherited_locks`).
+
+
+def release_inherited_locks() -> None:
+    """Close this process's copies of the run lock (a forked helper that must not keep the dataset locked)."""
     for fd in _HELD:
         try:
             os.close(fd)
@@ -150,8 +168,33 @@ def _close_held_in_child() -> None:
     _HELD.clear()
 
 
-if hasattr(os, "register_at_fork"):  # the lock belongs to the driver: it goes when the driver dies
-    os.register_at_fork(after_in_child=_close_held_in_child)
+def die_with_parent(parent: int) -> None:
+    """Make this forked process die when its parent `parent` does, however the parent dies (kill -9 included).
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; elsewhere a daemon thread that watches the parent pid. A
+    parent that died before this call ends the process at once.
+    """
+    import signal
+    import threading
+
+    done = False
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            done = libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0  # 1: PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            done = False
+    if os.getppid() != parent:  # the parent died before the death signal was armed
+        os._exit(1)
+    if not done:
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.5)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="kbr-parent-watch", daemon=True).start()
 
 
 def _holder(fd: int, tries: int = 40) -> str:

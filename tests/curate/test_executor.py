@@ -56,7 +56,7 @@ def test_killed_pool_worker_is_retried_or_reported(tmp_path, long_videos):
     base = ["all", long_videos, "--trim-s", "1", "--retries", "0"]
     assert curate(*base, "--root", tmp_path / "one").exit_code == 0
     root = tmp_path / "pool"
-    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / "l1"
+    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / ".tmp-l1"  # staging
     cmd = [sys.executable, "-m", "curate", *map(str, base), "--root", str(root), "--jobs", "2"]
 
     proc = subprocess.Popen([*cmd, "--worker-retries", "0"], cwd=REPO, stdout=subprocess.DEVNULL,

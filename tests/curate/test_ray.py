@@ -118,7 +118,7 @@ def test_killed_worker_is_retried_or_reported(tmp_path, long_videos):
     base = ["all", long_videos, "--trim-s", "1", "--retries", "0"]
     assert curate(*base, "--root", tmp_path / "local").exit_code == 0
     root = tmp_path / "ray"
-    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / "l1"
+    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / ".tmp-l1"  # staging
     cmd = [sys.executable, "-m", "curate", *map(str, base), "--root", str(root), *RAY]
 
     # no retries left: the lost worker is a status row and the other video still completes
@@ -146,7 +146,7 @@ def test_killed_driver_resumes_to_the_same_index(tmp_path, long_videos):
     base = ["all", long_videos, "--trim-s", "1", "--retries", "0"]
     assert curate(*base, "--root", tmp_path / "local").exit_code == 0
     root = tmp_path / "ray"
-    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / "l1"
+    video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / ".tmp-l1"  # staging
     proc = subprocess.Popen([sys.executable, "-m", "curate", *map(str, base), "--root", str(root), *RAY], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300

@@ -61,7 +61,7 @@ def test_changed_options_exit_2_naming_each_and_delete_nothing(tmp_path, videos)
     assert "--force" in errors[-1] and "another --root" in errors[-1] and len(errors) == 3
     assert "Traceback" not in res.output
 
-    res = curate("frames", manifest, "--root", root, *QUICK, "--image-format", "png")  # forgot --trim-s 2
+    res = curate("frames", manifest, "--root", root, *QUICK, "--trim-s", "300", "--image-format", "png")
     assert res.exit_code == 2
     assert {"error: --trim-s: 2 curated, 300 asked", "error: --image-format: jpg curated, png asked"} <= set(
         _errors(res.output))
