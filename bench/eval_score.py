@@ -20,6 +20,10 @@ by side in one run on the same predictions (a smooth 15% disparity error field, 
   * after, ``--protocol kbr``, one call: the same search without the thread pool (the trees built one after the
     other, one scipy ``query(..., workers=-1)`` per direction), as it was before this thread pool;
   * after, ``--protocol corrected``: every point, the search ``kbr eval score`` runs;
+  * the authors' search (when scikit-learn is installed): slowtv_monodepth ``src/core/metrics.py``
+    ``_chamfer_dist``, sklearn's ``NearestNeighbors(algorithm='kd_tree', n_jobs=1)`` fitted on each cloud in turn
+    and queried with every second point of the other, in pixel order, one thread; beside it our ``kbr`` search on
+    one thread (``cloud_workers=1``), so that the ratio is search against search, not cores against one core;
   * checks, image by image and bit for bit: ``kbr`` scored with the original search at the authors' stride gives
     the same metrics as the three ``kbr`` searches, and ``corrected`` gives the before variant's;
   * with a second ``--jobs`` value (e.g. ``--jobs 1 2``), before and after ``kbr`` again with that many worker
@@ -76,6 +80,20 @@ def one_call_search(pts_pred, pts_target, stride=1, workers=-1, exact=True):
         dist = np.empty(-(-len(pts) // stride))
         dist[order // stride] = other.query(pts[order], k=1, workers=workers, distance_upper_bound=bound)[0]
         out.append(dist)
+    return out[0], out[1]
+
+
+def authors_search(pts_pred, pts_target, stride=1, workers=-1, exact=True):
+    """The authors' search (slowtv_monodepth ``src/core/metrics.py`` ``_chamfer_dist``): sklearn's KD-tree on one
+    thread, fitted on the target cloud then on the predicted one, queried with ``src[::stride]`` in pixel order."""
+    import sklearn.neighbors as skln
+
+    if not exact:
+        raise ValueError("the authors' search is exact only")
+    out = []
+    for src, dst in ((pts_pred, pts_target), (pts_target, pts_pred)):
+        nn = skln.NearestNeighbors(n_neighbors=1, algorithm="kd_tree", n_jobs=1, metric="euclidean").fit(dst)
+        out.append(nn.kneighbors(src[::stride], return_distance=True)[0][:, 0])
     return out[0], out[1]
 
 
@@ -160,6 +178,21 @@ def main() -> None:
         "corrected": (corrected, None), "kbr_original": (kbr, original_search)}, jobs)
     for key, name in names.items():
         line(name, res[key][0], k, res[key][2])
+    try:
+        import sklearn
+    except ImportError:
+        print("  the authors' search (sklearn KD-tree): skipped, scikit-learn is not installed "
+              "(pip install scikit-learn)")
+    else:
+        one = ScoreConfig(max_depth=80.0, protocol="kbr", cloud_workers=1)
+        auth = side_by_side(pred[:k], depth[:k], K[:k], {"authors": (one, authors_search), "ours": (one, None)}, 1)
+        line(f"authors' search: sklearn {sklearn.__version__} KD-tree, 1 thread [{k} images]", auth["authors"][0], k,
+             auth["authors"][2])
+        line(f"after: --protocol kbr, 1 thread [{k} images]", auth["ours"][0], k, auth["ours"][2])
+        diff = max(abs(a["f_score_10"] - b["f_score_10"]) for a, b in zip(auth["authors"][1], auth["ours"][1]))
+        print(f"  speed-up, the authors' search / ours (1 thread each, --protocol kbr): "
+              f"{auth['authors'][0] / auth['ours'][0]:.2f}x; per image {auth['authors'][0] / k:.2f} s against "
+              f"{auth['ours'][0] / k:.2f} s; largest f_score_10 difference {diff:.2g}", flush=True)
     same_kbr = res["kbr"][1] == res["kbr_original"][1] == res["one_call"][1]
     same_corrected = res["corrected"][1] == res["before"][1]
     dt = {key: v[0] for key, v in res.items()}

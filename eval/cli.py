@@ -42,6 +42,18 @@ def _parse_size(size: str | None) -> tuple[int, int] | None:
     return h, w
 
 
+def _parse_range(spec: str | None) -> tuple[float, float] | None:
+    if spec is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in spec.split(":"))
+    except ValueError:
+        raise _fail(f"--viz-range {spec!r}: expected LO:HI, e.g. 0:0.5") from None
+    if not hi > lo:
+        raise _fail(f"--viz-range {spec!r}: HI must exceed LO")
+    return lo, hi
+
+
 @app.command("predict")
 def predict_cmd(
     ckpt: Annotated[Path, typer.Argument(help="the model: a `kbr train` checkpoint (best.pt or last.pt), the KBR "
@@ -51,7 +63,10 @@ def predict_cmd(
                                            "NPZ holding 'images'")],
     out: Out = Path("preds.npz"),
     size: Size = None,
-    viz: Annotated[Path | None, typer.Option("--viz", help="write input | colourised depth PNGs here")] = None,
+    viz: Annotated[Path | None, typer.Option("--viz", help="write input | colourised disparity | colour bar PNGs "
+                                             "here; each image on its own 5th-95th percentile")] = None,
+    viz_range: Annotated[str | None, typer.Option("--viz-range", metavar="LO:HI", help="one fixed disparity range "
+                                                  "for every --viz image, e.g. 0:0.5")] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 8,
     device: Annotated[str, typer.Option("--device", help="auto (a GPU when there is one), cpu or cuda[:N]")] = "auto",
 ) -> None:
@@ -60,7 +75,7 @@ def predict_cmd(
     'pred' is the model's scaled disparity at the network input size; `kbr eval score` resizes and aligns it.
     """
     try:
-        run_predict(ckpt, input_, out, _parse_size(size), viz, batch_size, device)
+        run_predict(ckpt, input_, out, _parse_size(size), viz, batch_size, device, _parse_range(viz_range))
     except (FileNotFoundError, ValueError) as e:
         raise _fail(str(e)) from None
     typer.echo(f"{out}: predictions written" + (f"; visualisations in {viz}" if viz else ""))

@@ -367,33 +367,37 @@ def load_preds(path: Path) -> np.ndarray | list[np.ndarray]:
     return [p[:h, :w] for p, (h, w) in zip(pred, shape.tolist())]
 
 
-def write_viz(folder: Path, images: Iterable, pred: np.ndarray, names: Sequence[str] | None = None,
-              cmap: str = "turbo") -> list[Path]:
-    """Write ``<name>.png``: the input beside its colourised prediction (near = warm), one per image.
+def write_viz(folder: Path, images: Iterable, pred, names: Sequence[str] | None = None,
+              cmap: str = "turbo", vmin: float | None = None, vmax: float | None = None) -> list[Path]:
+    """Write ``<name>.png``: the input, its colourised prediction (near = warm) and a labelled colour bar.
 
     Args:
         folder: output folder (created).
         images: paths or (H, W, 3) uint8 arrays, in the order of ``pred``.
-        pred: (N, h, w) disparity.
+        pred: (N, h, w) disparity, or a list of (h_i, w_i) maps.
         names: output stems (default ``00000``, ``00001``, ...).
         cmap: a matplotlib colour map.
+        vmin: the disparity at the bottom of the colour map for every image (default: each image's 5th percentile;
+            ``eval.viz``).
+        vmax: the disparity at the top (default: each image's 95th percentile).
 
     Returns:
         The written paths.
     """
     from PIL import Image
 
-    from eval.viz import colourise
+    from eval.viz import colour_bar, colourise, disparity_range
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for i, src in enumerate(images):
         img = read_image(src)
-        col = colourise(pred[i], cmap=cmap)
+        lo, hi = disparity_range(pred[i], vmin, vmax)
+        col = colourise(pred[i], cmap=cmap, vmin=lo, vmax=hi)
         col = np.asarray(Image.fromarray(col).resize((img.shape[1], img.shape[0]), Image.Resampling.BILINEAR))
         name = names[i] if names is not None else f"{i:05d}"
         path = folder / f"{name}.png"
-        Image.fromarray(np.concatenate([img, col], axis=1)).save(path)
+        Image.fromarray(np.concatenate([img, col, colour_bar(img.shape[0], lo, hi, cmap)], axis=1)).save(path)
         written.append(path)
     return written

@@ -90,7 +90,7 @@ def resolve_device(device: str) -> str:
 
 
 def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | None = None, viz: Path | None = None,
-                batch_size: int = 8, device: str = "auto") -> Path:
+                batch_size: int = 8, device: str = "auto", viz_range: tuple[float, float] | None = None) -> Path:
     """Library form of ``kbr eval predict``: predict scaled disparity for every input image and save it.
 
     Args:
@@ -104,9 +104,11 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
             high), resized as it does (torch bilinear on the float image). Our own checkpoints scale these rules
             to the size they were trained at (``data.size``). Mixed sizes are saved padded with ``shape``
             (``eval.predict.save_preds``); ``size`` in the NPZ is (2,) or, mixed, (N, 2).
-        viz: if given, write input | colourised depth PNGs into this folder.
+        viz: if given, write input | colourised disparity | colour bar PNGs into this folder.
         batch_size: images per forward pass.
         device: ``auto`` (a GPU when there is one), ``cpu`` or ``cuda[:N]``.
+        viz_range: a fixed disparity range (lo, hi) for every visualisation (default: each image's 5th-95th
+            percentile, ``eval.viz``).
 
     Returns:
         The predictions path (``out``).
@@ -134,7 +136,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
     uniform = len(set(sizes)) == 1
     save_preds(out, pred, size=np.asarray(sizes[0] if uniform else sizes, dtype=np.int32))
     if viz is not None:
-        write_viz(viz, sources, pred, names)
+        write_viz(viz, sources, pred, names, vmin=viz_range[0] if viz_range else None,
+                  vmax=viz_range[1] if viz_range else None)
     return out
 
 

@@ -77,9 +77,24 @@ def test_viz_side_by_side(tmp_path, scene):
     images = scene[0][:2]
     out = write_viz(tmp_path / "viz", images, np.random.default_rng(0).random((2, 10, 20)), names=["a", "b"])
     assert [p.name for p in out] == ["a.png", "b.png"]
-    assert Image.open(out[0]).size == (2 * images.shape[2], images.shape[1])
+    assert Image.open(out[0]).size == (2 * images.shape[2] + 64, images.shape[1])  # input | disparity | colour bar
     col = colourise(np.array([[0.0, 1.0], [2.0, np.nan]]))
     assert col.shape == (2, 2, 3) and col[0, 0].sum() == 0 and col[1, 1].sum() == 0 and col[1, 0].sum() > 0
+
+
+def test_viz_scales_each_map_to_its_own_percentiles(tmp_path, scene):
+    from eval.viz import disparity_range
+
+    # predictions between 3.9 and 6.3 span the whole colour map, not its top third
+    disp = np.linspace(3.9, 6.3, 200, dtype=np.float32).reshape(10, 20)
+    lo, hi = disparity_range(disp)
+    assert lo == pytest.approx(np.percentile(disp, 5)) and hi == pytest.approx(np.percentile(disp, 95))
+    col = colourise(disp, cmap="gray")
+    assert col[0, 0, 0] == 0 and col[-1, -1, 0] == 255
+    assert colourise(disp, cmap="gray", vmin=0, vmax=10)[-1, -1, 0] < 170  # a fixed range
+    assert disparity_range(np.full((4, 4), 2.0)) == (1.0, 3.0)  # a constant map sits mid-range
+    out = write_viz(tmp_path / "v", scene[0][:1], disp[None], vmin=0.0, vmax=10.0)
+    assert np.asarray(Image.open(out[0]))[:, -64:].std() > 0  # the colour bar is drawn
 
 
 def test_quickstart_size_rule():
@@ -148,3 +163,17 @@ def test_our_checkpoints_default_to_the_size_they_were_trained_at():
     assert default_sizes([img], (192, 640), trained=(384, 640)) == [(192, 640)]  # KBR (640 wide): unchanged
     assert default_sizes([img, img[:, :300]], trained=(64, 96)) == [(64, 96), (64, 32)]  # the quickstart rule, scaled
     assert trained_size(__file__) is None  # not a checkpoint of ours
+
+
+def test_predict_viz_range_option(tmp_path, tiny_model, scene_dir):
+    from typer.testing import CliRunner
+
+    from kbr import app
+
+    args = ["eval", "predict", str(tiny_model), str(scene_dir[0]), "--out", str(tmp_path / "p.npz"), "--viz",
+            str(tmp_path / "viz")]
+    res = CliRunner().invoke(app, [*args, "--viz-range", "0:0.5"])
+    assert res.exit_code == 0, res.output
+    assert len(list((tmp_path / "viz").glob("*.png"))) == 4
+    res = CliRunner().invoke(app, [*args, "--viz-range", "0.5:0"])
+    assert res.exit_code == 2 and "HI must exceed LO" in res.output
