@@ -301,7 +301,8 @@ def score(preds: np.ndarray, targets: Targets, cfg: ScoreConfig, progress=None, 
                       f"{[s['index'] for s in skipped][:20]}", EvalWarning, stacklevel=2)
     if degenerate:
         how = ("aligned with median scaling" if cfg.fallback == "median" else
-               "scored as the authors do (scale = shift = 0 where the fit is ill-posed)")
+               "scored as the authors do (scale = shift = 0 where the fit is ill-posed; --fallback median aligns "
+               "them by median scaling instead, --align median scores every image so)")
         warnings.warn(f"{len(degenerate)} of {len(items)} images had a degenerate {cfg.align} fit, {how}: "
                       f"{[d['index'] for d in degenerate][:20]}", EvalWarning, stacklevel=2)
     capped = [it for it in items if it.cloud_stride is not None and it.cloud_stride > cfg.cloud_stride]

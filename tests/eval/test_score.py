@@ -67,7 +67,7 @@ def test_degenerate_fit_is_scored_as_the_authors_and_flagged(scene):
     _, depth, K = scene
     pred = 1 / depth
     pred[2] = 0.3  # a constant prediction: least squares is ill-posed
-    with pytest.warns(EvalWarning, match="degenerate lsqr fit, scored as the authors do"):
+    with pytest.warns(EvalWarning, match="degenerate lsqr fit, scored as the authors do.*--fallback median"):
         r = score(pred, Targets(depth, K), ScoreConfig(cloud=False, protocol="corrected"))
     assert [d["index"] for d in r["degenerate"]] == [2] and "scale = shift = 0" in r["degenerate"][0]["reason"]
     item = r["per_image"][2]
