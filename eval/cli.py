@@ -201,14 +201,18 @@ def convert_cmd(
                                            "mannequin")],
     src: Annotated[Path, typer.Argument(help="the dataset's root, as unpacked from its official archives")],
     out: Out = Path("targets.npz"),
-    split: Annotated[Path | None, typer.Option("--split", help="split file (dataset-specific; see the docs)")] = None,
+    split: Annotated[Path | None, typer.Option("--split", help="split file (each dataset's default and format: "
+                                               "docs/datasets.md)")] = None,
     limit: Annotated[int | None, typer.Option("--limit", min=0, help="first N items (0 = all)")] = None,
     images: Annotated[Path | None, typer.Option("--images", help="separate image root (Sintel)")] = None,
     opt: Annotated[list[str] | None, typer.Option("--opt", help="converter option KEY=VALUE, e.g. pass=clean, "
                                                   "camera=CAMERA_01, depth_root=DIR, all_frames=1")] = None,
     protocol: Protocol = DEFAULT_PROTOCOL,
 ) -> None:
-    """Convert an official dataset layout into a targets NPZ (it records the protocol)."""
+    """Convert an official dataset layout into a targets NPZ (it records the protocol).
+
+    SRC is the folder the dataset's official archives unpack to. docs/datasets.md shows each dataset's folder tree, which files are read, the split files and the --opt options.
+    """  # noqa: E501 (one line: rich rewraps a docstring's lines but keeps its breaks)
     from eval.datasets import MissingDataset, convert
 
     options = {}

@@ -118,3 +118,12 @@ def test_bad_kitti_inputs_are_one_line_naming_the_file(tmp_path):
     png.write_bytes(b"not a png")
     code, out = kbr_cli("eval", "convert", "kitti_eigen_benchmark", src, "--split", split, "--out", tmp_path / "b.npz")
     assert code == 2 and str(png) in out and "not a readable depth PNG" in out and len(out.strip().splitlines()) == 1
+
+
+def test_convert_help_points_at_the_layouts():
+    from pathlib import Path
+
+    code, out = kbr_cli("eval", "convert", "--help")
+    assert code == 0 and "docs/datasets.md" in out and "kitti_eigen_zhou" in out
+    doc = (Path(__file__).parents[2] / "docs" / "datasets.md").read_text()
+    assert all(f"`{name}`" in doc for name in ("kitti_eigen", "kitti_eigen_zhou", "ddad", "nyud", "mannequin"))
