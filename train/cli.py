@@ -1,7 +1,8 @@
 """``kbr train``: fit KBR-style models from curated datasets.
 
 Exit status: 0 on success (and for a resumed run that had already finished), 2 on invalid input (unknown config,
-bad override, unknown encoder, unusable dataset, a resume that would change the schedule).
+bad override, unknown encoder, unusable dataset, a resume that would change the schedule), 130 / 143 when SIGINT /
+SIGTERM stopped the run (after saving ``last.pt``: the same command resumes).
 """
 
 from __future__ import annotations
@@ -25,8 +26,12 @@ def _fail(msg: str) -> typer.Exit:
 def fit(
     config: Annotated[str, Opt("--config", "-c", help="a name in train/configs/ (kbr, kbr_pp, tiny, ...) or a "
                                                       "YAML path")] = "kbr",
-    data: Annotated[list[Path], Opt("--data", help="curated dataset folder DIR/<dataset> (repeat to mix)")] = ...,
-    out: Annotated[Path, Opt("--out", help="run directory (resumes from its last.pt)")] = ...,
+    data: Annotated[list[Path], Opt("--data", help="curated dataset folder DIR/<dataset> (repeat to mix); its "
+                                                   "folder name, or a prefix of it, picks the per-dataset values "
+                                                   "(data.sizes, data.n_per_epoch, data.k_max: cribstv_mytours "
+                                                   "takes cribstv's, else default), printed at the start")] = ...,
+    out: Annotated[Path, Opt("--out", help="run directory (resumes from its last.pt; Ctrl-C or SIGTERM saves "
+                                           "it)")] = ...,
     max_steps: Annotated[int | None, Opt("--max-steps", min=1, help="stop after N optimizer steps; the LR "
                                                                      "schedule never changes with it (it comes from "
                                                                      "optim.epochs or optim.total_steps)")] = None,
@@ -35,7 +40,8 @@ def fit(
     set_: Annotated[list[str] | None, Opt("--set", help="override a config value: KEY=VALUE, e.g. "
                                                         "optim.lr=2e-4 (repeatable)")] = None,
     no_resume: Annotated[bool, Opt("--no-resume", help="start over even if OUT/last.pt exists")] = False,
-    no_progress: Annotated[bool, Opt("--no-progress", help="no progress bar")] = False,
+    no_progress: Annotated[bool, Opt("--no-progress", help="no progress bar (or, off a terminal, no progress "
+                                                           "lines)")] = False,
     init: Annotated[Path | None, Opt("--init", help="start the depth net from this checkpoint's depth-net weights "
                                                     "(a kbr last.pt/best.pt or the KBR authors' Lightning .ckpt); "
                                                     "pose net and optimizer fresh; ignored when OUT resumes")] = None,
@@ -82,6 +88,10 @@ def fit(
         typer.echo(f"{out}: already finished at step {n}{more}")
         return
     _summary(summary, out)
+    if summary.get("interrupted"):
+        typer.echo(f"{summary['interrupted']}: stopped at step {summary['steps']} (epoch {summary['epoch']}) and saved "
+                   f"{out / 'last.pt'}; run the same command to resume", err=True)
+        raise typer.Exit(143 if summary["interrupted"] == "SIGTERM" else 130)
 
 
 def _summary(s: dict, out: Path) -> None:

@@ -46,11 +46,20 @@ def list_configs() -> list[str]:
     return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
 
 
-def merge(base: dict, over: dict) -> dict:
-    """Recursive dict merge: values of ``over`` win; nested dicts merge."""
+TABLES = ("data.sizes", "data.n_per_epoch", "data.k_max")  # per-dataset tables: a config states each one whole
+
+
+def merge(base: dict, over: dict, path: str = "") -> dict:
+    """Recursive dict merge: values of ``over`` win; nested dicts merge, except the per-dataset tables.
+
+    ``over`` replaces a per-dataset table (``TABLES``) whole, so a config's table means what it says: ``tiny``'s
+    ``n_per_epoch: {default: 400}`` is 400 for every dataset, not 400 beside ``kbr``'s 30,000 for ``slowtv``.
+    """
     out = copy.deepcopy(base)
     for k, v in over.items():
-        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+        key = f"{path}{k}"
+        nested = isinstance(v, dict) and isinstance(out.get(k), dict) and key not in TABLES
+        out[k] = merge(out[k], v, key + ".") if nested else copy.deepcopy(v)
     return out
 
 
@@ -205,6 +214,8 @@ def explain(err: dict, raw: Mapping) -> str:
         return f"unknown key {key}{_nearest(key)}"
     if kind == "missing" and whole:
         return f"{key} is required"
+    if kind == "value_error":
+        return f"{key} {err['msg'].removeprefix('Value error, ')}"
     value = _value_at(raw, parts)
     if kind in ("greater_than_equal", "greater_than", "less_than_equal", "less_than"):
         return f"{key} must be {_bounds(_bounds_of(tp, meta), err)}, got {value!r}"

@@ -31,7 +31,6 @@ from train.geometry import flip_intrinsics, scale_intrinsics
 
 # KBR's support-gap ranges: handheld video U{1..5}, CribsTV U{1..3}, driving k = 1.
 K_MAX = {"driving": 1, "cribstv": 3, "default": 5}
-N_PER_EPOCH = {"slowtv": 30000, "cribstv": 15000, "mannequin": 15000, "kitti": 15000, "default": 15000}
 COLUMNS = ("video_id", "segment", "frame", "path", "width", "height", "split", "category", "fx", "fy", "cx", "cy")
 
 
@@ -39,15 +38,24 @@ class DataError(ValueError):
     """A curated dataset that cannot be trained on (missing index, no usable targets, no intrinsics)."""
 
 
-def lookup(table: dict, name: str, category: str | None = None) -> object:
-    """A per-dataset table's value for a dataset: by category, then name, then name prefix, then ``default``."""
+def lookup_key(table: dict, name: str, category: str | None = None) -> str:
+    """Which key of a per-dataset table applies: the category, then the name, then a name prefix, then ``default``.
+
+    ``cribstv`` matches ``cribstv_demo`` and ``cribstv_mytours``, ``kitti`` matches ``kitti_raw``: the dataset
+    folder's name picks the per-dataset values (``data.sizes``, ``data.n_per_epoch``, ``data.k_max``).
+    """
     for key in (category, name):
         if key is not None and key in table:
-            return table[key]
-    for prefix, v in table.items():  # e.g. "cribstv" matches "cribstv_demo"
+            return key
+    for prefix in table:
         if prefix != "default" and name.startswith(prefix):
-            return v
-    return table["default"]
+            return prefix
+    return "default"
+
+
+def lookup(table: dict, name: str, category: str | None = None) -> object:
+    """A per-dataset table's value for a dataset (the key :func:`lookup_key` picks)."""
+    return table[lookup_key(table, name, category)]
 
 
 @dataclass
@@ -173,7 +181,8 @@ class SupportDataset(torch.utils.data.Dataset):
         self.src_hw = tuple(int(v) for v in hw[np.argmax(count)])  # the plans' source shape: the commonest size
         split_col = self.cols["split"].astype(str)
         forbidden = "val" if split == "train" else "train"
-        self.usable = split_col != forbidden  # supports never cross the train/val split
+        # supports never cross the train/val split; test frames (imported KITTI/Mannequin) are neither
+        self.usable = (split_col != forbidden) & (split_col != "test")
         cand = np.flatnonzero(split_col == split)
         if len(split_col) == 0:
             raise DataError(f"no frames in {spec.path} (its index is empty): curate with more --keep or less "

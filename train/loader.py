@@ -14,7 +14,8 @@ import numpy as np
 import torch
 
 from train.config import AugConfig, Config
-from train.data import N_PER_EPOCH, DataError, DatasetSpec, SupportDataset, lookup
+from train.data import DataError, DatasetSpec, SupportDataset, lookup
+from train.interrupt import ignore_signals
 
 
 class MixedDataset(torch.utils.data.Dataset):
@@ -109,6 +110,7 @@ def collate(items: list[dict]) -> dict:
 
 def _worker_init(_: int) -> None:
     torch.set_num_threads(1)  # small per-sample ops: threads in every worker only oversubscribe the cores
+    ignore_signals()  # Ctrl-C / SIGTERM reach the whole process group: the main process saves and stops
 
 
 def build_loader(datasets: Sequence[SupportDataset], n_per_epoch: Sequence[int], batch_size: int, workers: int,
@@ -132,9 +134,8 @@ def dataset_specs(cfg: Config, data: Sequence[str | Path]) -> list[DatasetSpec]:
     for path in data:
         path = Path(path)
         size = tuple(lookup({**d.sizes, "default": d.size}, path.name))  # by name, then prefix (kitti_raw: kitti)
-        n = int(lookup({**N_PER_EPOCH, **d.n_per_epoch}, path.name))
-        specs.append(DatasetSpec(path, size=size, n_per_epoch=n, k_max={**{"default": 5}, **d.k_max},
-                                 draft=d.jpeg_draft))
+        n = int(lookup(d.n_per_epoch, path.name))
+        specs.append(DatasetSpec(path, size=size, n_per_epoch=n, k_max=dict(d.k_max), draft=d.jpeg_draft))
     return specs
 
 

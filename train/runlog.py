@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -54,25 +55,36 @@ def panel(capture: dict) -> torch.Tensor:
     return torch.cat([top, bottom], 1).clamp(0, 1)
 
 
+def _clock(seconds: float) -> str:
+    s = int(round(max(seconds, 0)))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
 class RunLog:
     """Rank 0's ``log.jsonl``, progress bar and TensorBoard writer (no path, no progress: all no-ops).
+
+    With ``progress`` on a terminal it shows a rich progress bar; when stdout is not a terminal (a log file, a
+    pipe, SLURM's output) it prints one plain line every ``every`` steps instead (:meth:`step`): the step, epoch,
+    loss, samples/s and the time left.
 
     Args:
         path: the JSONL file (appended to), or None.
         total: steps of the run (for the progress bar).
         done: steps already done (for the progress bar).
-        progress: show a rich progress bar.
+        progress: show progress (a bar on a terminal, plain lines otherwise).
         epochs: epochs of the schedule (the bar shows ``epoch e/epochs``).
         tb: the TensorBoard folder (``RUN/tb``), or None for no TensorBoard.
     """
 
     def __init__(self, path: Path | None, total: int, done: int, progress: bool, epochs: int = 0,
                  tb: Path | None = None):
-        self.epochs = epochs
+        self.epochs, self.total, self.done = epochs, total, done
         self.file = open(path, "a") if path is not None else None
         self.tb = tensorboard_writer(tb) if tb is not None else None
         self.bar = self.task = None
-        if progress:
+        self.lines = progress and not sys.stdout.isatty()
+        self.t0 = time.monotonic()
+        if progress and not self.lines:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
             self.bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
@@ -108,10 +120,19 @@ class RunLog:
                 for key, value in rec.items():
                     if key not in NOT_SCALARS and isinstance(value, (int, float)) and math.isfinite(value):
                         self.tb.add_scalar(f"train/{key}", value, rec["step"])
+        if self.lines and (rec["step"] % every == 0 or rec["step"] in (1, self.total)):
+            print(self.progress_line(rec), flush=True)
         if self.bar is not None:
             self.bar.update(self.task, completed=rec["step"],
                             info=f"epoch {rec['epoch']}/{self.epochs} loss {rec['loss']:.4f} "
                                  f"{rec['samples_per_s']:.1f} img/s")
+
+    def progress_line(self, rec: dict) -> str:
+        """``step 20/300 (epoch 1/6): loss 0.1234, 8.1 samples/s, 0:04:10 left``, the time left from this run's pace."""
+        done = rec["step"] - self.done
+        left = (self.total - rec["step"]) * (time.monotonic() - self.t0) / max(done, 1)
+        return (f"step {rec['step']}/{self.total} (epoch {rec['epoch']}/{self.epochs}): loss {rec['loss']:.4f}, "
+                f"{rec['samples_per_s']:.1f} samples/s, {_clock(left)} left")
 
     def image(self, step: int, capture: dict | None) -> None:
         """Write the panel of a captured forward pass (`panel`); None or no TensorBoard is a no-op."""

@@ -6,11 +6,13 @@ The schedule's length comes from the config alone (``optim.epochs`` or ``optim.t
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 
 import torch.nn as nn
 
-from train.config import OptimConfig
+from train.config import Config, OptimConfig
+from train.data import DatasetSpec, lookup, lookup_key
 
 
 def lr_lambda(warmup: int, total: int, drop_at: int, gamma: float, steps_per_epoch: int = 1,
@@ -56,4 +58,43 @@ def param_groups(model: nn.Module, optim: OptimConfig) -> list[dict]:
         if no_decay:
             group["weight_decay"] = 0.0
         out.append(group)
+    return out
+
+
+def describe_schedule(cfg: Config, specs: Sequence[DatasetSpec], batches_per_epoch: int, total: int, drop_at: int,
+                      start: int, stop: int, world: int = 1) -> list[str]:
+    """What a run will do, printed at its start.
+
+    Each dataset's per-dataset values with the table key that gave them, then the schedule (steps an epoch, in
+    all, the drop), this run's steps and its first validation.
+
+    Args:
+        cfg: the run's config.
+        specs: the training datasets' specs, in ``--data`` order.
+        batches_per_epoch: loader batches in an epoch (per process).
+        total: optimizer steps of the schedule.
+        drop_at: the step of the learning-rate drop.
+        start: steps already done (a resumed run).
+        stop: the step this run stops at.
+        world: processes.
+
+    Returns:
+        The lines, without newlines.
+    """
+    d, o, t = cfg.data, cfg.optim, cfg.train
+    out = []
+    for s in specs:
+        size_key = f"data.sizes.{lookup_key(d.sizes, s.name)}" if lookup_key(d.sizes, s.name) != "default" else \
+            "data.size"
+        out.append(f"data {s.name}: {s.size[0]}x{s.size[1]} ({size_key}), {s.n_per_epoch} samples an epoch "
+                   f"(data.n_per_epoch.{lookup_key(d.n_per_epoch, s.name)}), support gap up to "
+                   f"{lookup(s.k_max, s.name)} (data.k_max.{lookup_key(s.k_max, s.name)}; a category's entry first)")
+    per_epoch = math.ceil(batches_per_epoch / o.accumulate)
+    first_val = min(stop, (start // per_epoch + 1) * per_epoch)
+    epochs = math.ceil(total / per_epoch)
+    out.append(f"schedule: {batches_per_epoch} batches of {d.batch_size} x {world} process(es) an epoch = "
+               f"{per_epoch} optimizer steps (optim.accumulate {o.accumulate}); {epochs} epochs = {total} steps, "
+               f"lr x{o.drop_gamma} from step {drop_at}")
+    out.append(f"this run: steps {start + 1}..{stop}; validation and best.pt at each epoch's end (the first at step "
+               f"{first_val}); last.pt every {t.ckpt_every} steps and at the end; Ctrl-C or SIGTERM saves last.pt")
     return out

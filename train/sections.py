@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 PosInt = Annotated[int, Field(ge=1)]
 NonNegInt = Annotated[int, Field(ge=0)]
@@ -37,7 +37,9 @@ class DepthConfig(Section):
     Attributes:
         encoder: timm model name.
         decoder: ``dispnet`` or ``dpt``.
-        pretrained: start from timm's ImageNet weights.
+        pretrained: where the encoder starts: false (random), true (timm's default weights, from the hub or its
+            cache), a timm tag (``convnext_base.fb_in1k``) or a path to a weights file or model folder
+            (``train.models.weights``).
         img_size: (h, w) token grid of ViT-like encoders (``dpt``), or None.
         min_depth: depth of disparity 1.
         max_depth: depth of disparity 0.
@@ -45,7 +47,7 @@ class DepthConfig(Section):
 
     encoder: str
     decoder: Literal["dispnet", "dpt"] = "dispnet"
-    pretrained: bool = False
+    pretrained: bool | str = False
     img_size: HW | None = None
     min_depth: Annotated[float, Field(gt=0)] = 0.1
     max_depth: Annotated[float, Field(gt=0)] = 100.0
@@ -56,7 +58,8 @@ class PoseConfig(Section):
 
     Attributes:
         encoder: timm model name.
-        pretrained: start from timm's ImageNet weights.
+        pretrained: where the encoder starts, as ``model.depth.pretrained``; timm adapts 3-channel weights to
+            the 6-channel stem.
         learn_K: predict the intrinsics (else they come from the index).
         fwd_pose: the forward-motion constraint (see ``train.objective.compute_loss``).
         pose_scale: multiplies the pose outputs so the initial motion is small.
@@ -65,7 +68,7 @@ class PoseConfig(Section):
     """
 
     encoder: str
-    pretrained: bool = False
+    pretrained: bool | str = False
     learn_K: bool = True
     fwd_pose: bool = False
     pose_scale: float = 0.01
@@ -163,8 +166,11 @@ class DataConfig(Section):
         batch_size: samples per process and step.
         sizes: per dataset (h, w) overriding ``size``.
         workers: loader worker processes.
-        n_per_epoch: samples an epoch draws per dataset (over ``train.data.N_PER_EPOCH``).
-        k_max: largest support gap by category or dataset prefix (over ``{"default": 5}``).
+        n_per_epoch: samples an epoch draws per dataset; needs a ``default`` entry.
+        k_max: largest support gap by category or dataset prefix; needs a ``default`` entry.
+
+    The three per-dataset tables are looked up by the dataset folder's name, then a prefix of it
+    (``train.data.lookup_key``), and a config's table replaces its base's whole (``train.config.merge``).
         fixed_supp: always the +-1 supports.
         max_retries: redraws when a support frame is missing.
         val_batches: validation batches per val set (``val_batches * batch_size`` targets spread over its
@@ -178,13 +184,20 @@ class DataConfig(Section):
     batch_size: PosInt
     sizes: dict[str, HW] = Field(default_factory=dict)
     workers: NonNegInt = 4
-    n_per_epoch: dict[str, PosInt] = Field(default_factory=dict)
-    k_max: dict[str, PosInt] = Field(default_factory=dict)
+    n_per_epoch: dict[str, PosInt] = Field(default_factory=lambda: {"default": 15000})
+    k_max: dict[str, PosInt] = Field(default_factory=lambda: {"default": 5})
     fixed_supp: bool = False
     max_retries: NonNegInt = 10
     val_batches: PosInt = 50
     jpeg_draft: bool = True
     val_seed: NonNegInt = 0
+
+    @field_validator("n_per_epoch", "k_max")
+    @classmethod
+    def _has_default(cls, table: dict) -> dict:
+        if "default" not in table:
+            raise ValueError("needs a 'default' entry (the value of every dataset the table does not name)")
+        return table
 
 
 class TrainConfig(Section):

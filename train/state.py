@@ -78,6 +78,8 @@ class Run:
         state: the counters of :func:`new_state`.
         total: optimizer steps of the schedule.
         drop_at: the step of the learning-rate drop.
+        interrupted: the signal this process was sent (``train.interrupt``), or None.
+        stop: some process was interrupted: every process stops after this step (agreed in ``train_step``).
     """
 
     cfg: Config
@@ -90,6 +92,8 @@ class Run:
     state: dict = field(default_factory=new_state)
     total: int = 0
     drop_at: int = 0
+    interrupted: str | None = None
+    stop: bool = False
 
     @property
     def optim(self) -> OptimConfig:

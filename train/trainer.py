@@ -45,12 +45,14 @@ from train.distributed import (
     init_distributed,
     wrap_ddp,
 )
+from train.interrupt import stop_on_signals
 from train.loader import build_datasets, build_loader
 from train.models.encoders import check_encoders
 from train.models.factory import format_param_counts, param_counts
 from train.monitor import CollapseMonitor
 from train.objective import KBRModel
 from train.runlog import RunLog
+from train.schedule import describe_schedule
 from train.state import Run, build_run, current_epoch, resume_run, save_run, save_weights
 from train.validation import to_device, validate_datasets
 
@@ -73,7 +75,8 @@ def train_step(run: Run, batches: dict | Sequence[dict]) -> tuple[float, dict]:
     micro-batches may be left; they still make a step, with the same divisor (as Lightning).
 
     A loss that is not finite on any process is never trained on: the step is skipped and counted in
-    ``state["skipped"]``; the scheduler and the counters advance either way.
+    ``state["skipped"]``; the scheduler and the counters advance either way. The same collective tells every
+    process whether one of them was interrupted (``run.stop``).
 
     Args:
         run: the run.
@@ -93,7 +96,10 @@ def train_step(run: Run, batches: dict | Sequence[dict]) -> tuple[float, dict]:
             run.scaler.scale(loss / run.optim.accumulate).backward()  # a bad step's gradients are never used
         losses.append(loss.detach().float())
         stats_all.append(stats)
-    finite = all_reduce_min(torch.isfinite(torch.stack(losses)).all().float()).item() >= 1  # one sync per step
+    ok = torch.isfinite(torch.stack(losses)).all().float()
+    go = torch.ones_like(ok) * (run.interrupted is None)
+    flags = all_reduce_min(torch.stack([ok, go])).tolist()  # one sync per step: finite everywhere, nobody stopped
+    finite, run.stop = flags[0] >= 1, flags[1] < 1
     if not finite:
         run.state["skipped"] += 1
     else:
@@ -166,7 +172,8 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
         max_steps: stop after this many optimizer steps, or at the schedule's end when sooner (overrides
             ``train.max_steps``); the schedule never depends on it.
         resume: continue from ``out/last.pt`` when present.
-        progress: show a rich progress bar (rank 0).
+        progress: show progress on rank 0: a rich bar on a terminal, else a plain line every ``train.log_every``
+            steps (step, loss, samples/s, time left); the schedule is printed at the start either way.
         on_step: ``on_step(step, record)`` after every step (tests use it to simulate a kill).
         init: start the depth net from this checkpoint's depth-net weights (ours or the KBR authors' Lightning
             ``.ckpt``; ``train.checkpoints.init_depth_weights``); the pose net and the optimizer start fresh. A run
@@ -175,8 +182,9 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
 
     Returns:
         Summary: steps, epoch (1-based, of the last step) and epochs (of the schedule), skipped steps, last and
-        best losses, seconds, ``already_finished`` (the resumed run had nothing left to do: no step was taken)
-        and ``total_steps`` (the schedule's).
+        best losses, seconds, ``already_finished`` (the resumed run had nothing left to do: no step was taken),
+        ``total_steps`` (the schedule's) and ``interrupted`` (the signal that stopped the run after saving
+        ``last.pt``, or None).
 
     Raises:
         ConfigError: an unknown timm encoder (checked before anything is built), an epoch without a batch, a
@@ -229,7 +237,7 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
     summary = {"steps": run.state["step"], "epoch": current_epoch(run.state), "epochs": epochs,
                "skipped": run.state["skipped"], "loss": float("nan"), "best": run.state["best"], "resumed": resumed,
                "seconds": 0.0, "samples_per_s": 0.0, "world_size": world, "total_steps": total,
-               "already_finished": resumed and run.state["step"] >= stop}
+               "already_finished": resumed and run.state["step"] >= stop, "interrupted": None}
     if summary["already_finished"]:  # nothing to do: leave config.yaml, log.jsonl and the checkpoints alone
         return summary
     run.ddp = wrap_ddp(run.model, dev)
@@ -245,9 +253,12 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
     t0 = time.perf_counter()
     epoch_losses, last_loss, rate = [], float("nan"), 0.0
     monitor = CollapseMonitor()  # a collapsed depth net still lowers the loss: say so in the log and summary
+    if is_main:
+        print("\n".join(describe_schedule(cfg, [s.spec for s in train_sets], batches_per_epoch, total, drop_at,
+                                           run.state["step"], stop, world)), flush=True)
     run.model.train()
-    try:
-        while run.state["step"] < stop:
+    with stop_on_signals(run), contextlib.closing(log):
+        while run.state["step"] < stop and not run.stop:
             loader.batch_sampler.set_epoch(run.state["epoch"], run.state["batch_in_epoch"])
             loader.generator = torch.Generator().manual_seed(seed * 1000 + run.state["epoch"])
             tick = time.perf_counter()
@@ -282,18 +293,19 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
                     save_run(run, last)
                 if on_step is not None:
                     on_step(run.state["step"], rec)
-                if run.state["step"] >= stop:
+                if run.state["step"] >= stop or run.stop:
                     break
                 since = time.perf_counter()  # logging and checkpoints are not loader waits
+            if run.stop:  # SIGINT/SIGTERM somewhere: keep the step just taken, resume from it
+                save_run(run, last)
+                break
             epoch_done = run.state["batch_in_epoch"] >= batches_per_epoch
             if epoch_done or run.state["step"] >= stop:
                 end_epoch(run, val_sets, epoch_losses, epoch_done, log, out, monitor)
                 if epoch_done:
                     epoch_losses = []
-    finally:
-        log.close()
     summary.update(steps=run.state["step"], epoch=current_epoch(run.state), skipped=run.state["skipped"],
                    loss=last_loss, best=run.state["best"], seconds=time.perf_counter() - t0, samples_per_s=rate,
-                   warnings=monitor.summary())
+                   warnings=monitor.summary(), interrupted=(run.interrupted or "signal") if run.stop else None)
     barrier()
     return summary

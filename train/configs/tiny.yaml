@@ -4,7 +4,8 @@ data:
   size: [64, 96]
   batch_size: 8
   workers: 2
-  n_per_epoch: {default: 400}
+  sizes: {}                 # 64x96 for every dataset (a config's per-dataset table replaces its base's whole)
+  n_per_epoch: {default: 400}   # 400 samples (50 steps) an epoch for every dataset, whatever its name
   val_batches: 4
 aug:
   araug: 0.0                # no AR-Aug: in 300 CPU steps it only slows learning (issue 16; kbr keeps it)
