@@ -21,7 +21,7 @@ from curate.sampling import assign_shot_splits, assign_splits
 from curate.shots.contact import write_html, write_png
 from curate.state import Plan, plans
 from curate.status import OK
-from curate.util import atomic_write_json, read_json
+from curate.util import atomic_write_json, read_json, redact_url
 
 
 def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:
@@ -40,7 +40,8 @@ def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:
     params = p.params or cfg.frame_params(row, "")
     cam = camera(cfg.root, cfg.dataset, cfg.kind, row.video_id, rec.get("width"), rec.get("height"))
     return {
-        "video_id": row.video_id, "seq": row.seq, "url": row.url, "path": str(row.path) if row.path else None,
+        "video_id": row.video_id, "seq": row.seq, "url": row.url and redact_url(row.url),
+        "path": str(row.path) if row.path else None,
         "category": row.category, "subcategory": row.subcategory, "status": status, "error": error,
         "attempts": rec.get("attempts", 0), "duration_s": rec.get("duration_s"), "fps": rec.get("fps"),
         "width": rec.get("width"), "height": rec.get("height"), "vcodec": rec.get("vcodec"),

@@ -121,14 +121,12 @@ def link_local(host: str) -> bool:
 
 
 def url_host(url: str) -> tuple[str | None, str | None]:
-    """``(host, None)`` of a well-formed URL, else ``(None, why)``: one line, never an exception."""
+    """``(host or None, None)`` of a well-formed URL, else ``(None, why)``: one line, never an exception."""
     try:
         parts = urlparse(url)
         host, _ = parts.hostname, parts.port  # both raise ValueError on a malformed netloc
     except ValueError as e:
         return None, f"url {url!r} is not a valid URL ({e})"
-    if not host:
-        return None, f"url {url!r} has no host"
     return host, None
 
 
@@ -136,7 +134,7 @@ def parse_row(raw: dict[str, str], line: int, base: Path) -> tuple[ManifestRow |
     """Validate one CSV record. Returns the row (None when refused) and the reasons it was refused."""
     get = {k: (raw.get(k) or "").strip() for k in REQUIRED + OPTIONAL}
     errors: list[str] = []
-    for k in REQUIRED + OPTIONAL:  # a quoted field over two lines, a NUL: never silently joined or passed on
+    for k in ("video_id", "url", "path", "seq"):  # names files and requests: a quoted line break or a NUL is refused
         if CONTROL.search(raw.get(k) or ""):
             errors.append(f"{k} {raw[k]!r} holds a line break or control character")
     if errors:
@@ -156,6 +154,8 @@ def parse_row(raw: dict[str, str], line: int, base: Path) -> tuple[ManifestRow |
             errors.append(bad_url)
         elif scheme not in ("http", "https"):
             errors.append(f"url scheme {scheme or '(none)'!r} is not http or https")
+        elif not host:
+            errors.append(f"url {url!r} has no host")
         elif link_local(host or ""):
             errors.append(f"url {url!r} points to a link-local address (169.254.0.0/16, fe80::/10: cloud "
                           "metadata services): refused")

@@ -23,7 +23,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from curate.assemble import build_index
 from curate.config import CurateConfig
-from curate.download.fetch import DownloadTask, fetch_video, invalidate
+from curate.download.fetch import DownloadTask, fetch_video, invalidate, sweep_cookie_copies
 from curate.download.limiter import Limits
 from curate.executor import STAGES, Executor, ExecutorError, LocalExecutor, RayOptions, StageResult, T, console
 from curate.frames import DONE, FAILED, FrameTask, extract_video, params_options, verify
@@ -68,6 +68,7 @@ def _describe(result: StageResult) -> str:
 def download_stage(rows: list[ManifestRow], cfg: CurateConfig, ex: Executor) -> list[StageResult]:
     """Fetch every row; all workers share the executor's download limiter."""
     cfg.videos_dir.mkdir(parents=True, exist_ok=True)
+    sweep_cookie_copies()  # the private cookie copies of killed runs
     limiter = ex.limiter() if any(row.url for row in rows) else None
     tasks = [DownloadTask(row, cfg.videos_dir, cfg.download, limiter) for row in rows]
     results = run_pool(fetch_video, tasks, ex, "download")

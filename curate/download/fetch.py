@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import os
 import random
+import re
 import shutil
 import socket
 import tempfile
@@ -29,7 +30,7 @@ from urllib.parse import urlparse
 from curate.download.limiter import Limits, slot
 from curate.manifest import ManifestRow, link_local
 from curate.status import CORRUPT_UPSTREAM, LINK_LOCAL, LONG_BACKOFF, OK, StageResult, classify, is_permanent
-from curate.util import atomic_write_json, commit, file_stamp, read_json, sha256_file
+from curate.util import atomic_write_json, commit, file_stamp, pid_alive, read_json, redact_url, sha256_file
 from curate.video import VideoError, probe
 
 # itag 136 is YouTube's 1280x720 H.264 video-only stream, the one the paper used; then any 720p H.264
@@ -159,12 +160,38 @@ SECRET_KEYS = frozenset({"cookies", "http_headers"})  # what info.json never hol
 
 
 def scrub_info(obj):
-    """`obj` (yt-dlp's info dict) without the `SECRET_KEYS`, at every level (``formats`` included)."""
+    """`obj` (yt-dlp's info dict) without the `SECRET_KEYS`, at every level (``formats`` included).
+
+    The password of every URL in it is redacted too (`curate.util.redact_url`).
+    """
     if isinstance(obj, dict):
         return {k: scrub_info(v) for k, v in obj.items() if k not in SECRET_KEYS}
     if isinstance(obj, (list, tuple)):
         return [scrub_info(v) for v in obj]
+    if isinstance(obj, str) and "@" in obj:  # a URL, or a bare user:password@host (``webpage_url_domain``)
+        return re.sub(r"^([^/@:\s]+):[^/@\s]*@(?=[^/\s]+$)", r"\1:***@", redact_url(obj))
     return obj
+
+
+COOKIE_PREFIX = "kbr-cookies-"  # + "<pid>-": the private copies in the temp folder, swept once their process died
+
+
+def sweep_cookie_copies(folder: str | None = None) -> int:
+    """Delete the private cookie copies (`private_cookies`) that killed runs left in the temp folder.
+
+    A copy whose pid is alive, or that another user owns, is left alone. Returns how many went.
+    """
+    n = 0
+    for p in Path(folder or tempfile.gettempdir()).glob(f"{COOKIE_PREFIX}*.txt"):
+        head = p.name[len(COOKIE_PREFIX):].partition("-")[0]
+        try:
+            mine = p.lstat().st_uid == os.getuid()
+        except OSError:
+            continue
+        if mine and (not head.isdigit() or int(head) != os.getpid() and not pid_alive(int(head))):
+            p.unlink(missing_ok=True)
+            n += 1
+    return n
 
 
 @contextmanager
@@ -177,7 +204,7 @@ def private_cookies(path: str | None) -> Iterator[str | None]:
     if path is None:
         yield None
         return
-    fd, copy = tempfile.mkstemp(prefix="kbr-cookies-", suffix=".txt")  # O_EXCL, mode 0600
+    fd, copy = tempfile.mkstemp(prefix=f"{COOKIE_PREFIX}{os.getpid()}-", suffix=".txt")  # O_EXCL, mode 0600
     try:
         with os.fdopen(fd, "wb") as dst, open(path, "rb") as src:
             shutil.copyfileobj(src, dst)
@@ -307,7 +334,7 @@ def fetch_video(task: DownloadTask) -> StageResult:
 def _download(task: DownloadTask, prev: dict) -> dict:
     row, opts = task.row, task.options
     work = task.videos_dir / f".tmp-{row.video_id}"
-    rec = {"video_id": row.video_id, "url": row.url, "downloader_version": _yt_dlp_version(),
+    rec = {"video_id": row.video_id, "url": redact_url(row.url), "downloader_version": _yt_dlp_version(),
            "attempts": prev.get("attempts", 0), "corrupt_downloads": prev.get("corrupt_downloads", 0)}
     for n in range(opts.retries + 1):
         rec["attempts"] += 1
@@ -315,7 +342,7 @@ def _download(task: DownloadTask, prev: dict) -> dict:
             status, error, facts = _attempt(row, opts, work)
         if status == OK:
             break
-        rec.update(status=status, error=error)
+        rec.update(status=status, error=redact_url(error or "") or None)
         delay = _backoff(n, status, opts)
         if status in LONG_BACKOFF and task.limiter is not None:
             task.limiter.pause(delay)  # the egress IP is flagged: every worker waits, not just this one
