@@ -14,7 +14,7 @@ F = torch.nn.functional
 
 from kbr import app  # noqa: E402
 from train.checkpoints import is_lightning_checkpoint, load_checkpoint, ours_to_lightning  # noqa: E402
-from train.models import create_depth_net  # noqa: E402
+from train.models.factory import create_depth_net  # noqa: E402
 
 ENCODER = "resnet10t"
 MEAN, STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)

@@ -165,6 +165,13 @@ def test_our_checkpoints_default_to_the_size_they_were_trained_at():
     assert trained_size(__file__) is None  # not a checkpoint of ours
 
 
+def test_trained_size_reads_the_checkpoint_config(tmp_path):
+    from eval.predict import trained_size
+
+    torch.save({"kbr_format": 1, "config": {"data": {"size": [64, 96]}}}, tmp_path / "best.pt")
+    assert trained_size(tmp_path / "best.pt") == (64, 96)
+
+
 def test_predict_viz_range_option(tmp_path, tiny_model, scene_dir):
     from typer.testing import CliRunner
 
