@@ -2,11 +2,11 @@
 seed: 0
 data:
   size: [384, 640]          # network (h, w): validation, and batches AR-Aug leaves at the network size
-  sizes: {kitti: [192, 640]}   # per dataset (name or prefix); the authors' val shapes (cfg/kbr/default.yaml)
+  sizes: {kitti: [192, 640], mannequin: [384, 640], slowtv: [384, 640]}   # the authors' val shapes, by name/prefix
   batch_size: 4             # per process
   workers: 4
   n_per_epoch: {slowtv: 30000, cribstv: 15000, mannequin: 15000, kitti: 15000, default: 15000}
-  k_max: {driving: 1, cribstv: 3, default: 5}   # support gap k ~ U{1..k_max}: by category, then dataset prefix
+  k_max: {driving: 1, kitti: 1, cribstv: 3, mannequin: 5, default: 5}   # k ~ U{1..k_max}: by category, then name
   fixed_supp: false         # ablation: always k = 1
   max_retries: 10           # redraws when a support frame is missing
   val_batches: 50           # x batch_size val targets per dataset, spread over every video (seed val_seed)
