@@ -97,10 +97,10 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         ckpt: the model file (any loader registered in ``eval.predict``).
         input_: a folder of images (sorted by name) or a targets NPZ holding ``images``.
         out: the predictions NPZ to write.
-        size: network input (H, W) for every image; default (``eval.predict.default_sizes``) for a targets NPZ: the
+        size: network input (H, W) for every image; default (``eval.sizes.default_sizes``) for a targets NPZ: the
             dataset's KBR size (else 640 wide keeping each image's aspect ratio), resized as the authors' evaluation
             datasets do (PIL bilinear on the 8-bit image); for a folder: each image at the size rule of the
-            authors' ``api/quickstart/run.py`` (``eval.predict.quickstart_size``: landscape 640 wide, portrait 384
+            authors' ``api/quickstart/run.py`` (``eval.sizes.quickstart_size``: landscape 640 wide, portrait 384
             high), resized as it does (torch bilinear on the float image). Our own checkpoints scale these rules
             to the size they were trained at (``data.size``). Mixed sizes are saved padded with ``shape``
             (``eval.predict.save_preds``); ``size`` in the NPZ is (2,) or, mixed, (N, 2).
@@ -117,7 +117,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         FileNotFoundError: a missing model or input.
         ValueError: an input that is neither a folder nor a targets NPZ with images.
     """
-    from eval.predict import default_sizes, load_model, predict, save_preds, trained_size, write_viz
+    from eval.predict import load_model, predict, save_preds, write_viz
+    from eval.sizes import default_sizes, trained_size
 
     device = resolve_device(device)
     sources, names, targets = _inputs(input_)

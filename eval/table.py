@@ -317,6 +317,9 @@ def build_table(records: list[dict], ref: str, models: list[str] | None = None, 
                 if col[0] == r["dataset"] and col[1] in r["metrics"]:
                     values[r["model"]].setdefault(col, []).append(float(r["metrics"][col[1]]))
     table = Table(models, columns, values, ref, str(align), protocol)
+    if not any(values[ref].values()):
+        warnings.warn(f"--ref {ref} has no {align} results in these columns: the improvement column is empty "
+                      "(pick another --ref, or the alignment its results have)", UserWarning, stacklevel=2)
     other = {}
     for r in records:
         if r["model"] in values and r.get("align") not in (None, str(align)):

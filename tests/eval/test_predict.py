@@ -98,7 +98,7 @@ def test_viz_scales_each_map_to_its_own_percentiles(tmp_path, scene):
 
 
 def test_quickstart_size_rule():
-    from eval.predict import quickstart_size
+    from eval.sizes import quickstart_size
 
     # api/quickstart/run.py get_img_shape: 640 wide (landscape) or 384 high (portrait), int() then round to 32
     assert quickstart_size(50, 90) == (352, 640) and quickstart_size(90, 50) == (384, 224)
@@ -155,7 +155,7 @@ def test_a_folder_of_mixed_sizes_predicts_each_at_its_own_size(tmp_path, tiny_mo
 
 
 def test_our_checkpoints_default_to_the_size_they_were_trained_at():
-    from eval.predict import default_sizes, trained_size
+    from eval.sizes import default_sizes, trained_size
 
     img = np.zeros((480, 640, 3), np.uint8)
     assert default_sizes([img], (480, 640)) == [(480, 640)]  # NYUD-v2 as the authors predict it
@@ -166,7 +166,7 @@ def test_our_checkpoints_default_to_the_size_they_were_trained_at():
 
 
 def test_trained_size_reads_the_checkpoint_config(tmp_path):
-    from eval.predict import trained_size
+    from eval.sizes import trained_size
 
     torch.save({"kbr_format": 1, "config": {"data": {"size": [64, 96]}}}, tmp_path / "best.pt")
     assert trained_size(tmp_path / "best.pt") == (64, 96)

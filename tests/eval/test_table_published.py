@@ -98,3 +98,10 @@ def test_fewer_seeds_than_the_row_claims(tmp_path):
     write(tmp_path / "empty" / "s0", "nyud", {})
     with pytest.warns(UserWarning, match="no metrics"):
         assert load_results([str(tmp_path / "empty")]) == []
+
+
+def test_a_reference_without_results_is_named(tmp_path):
+    write(tmp_path / "a" / "s0", "nyud", {"abs_rel": 12.0, "delta_1.25": 85.0})
+    write(tmp_path / "b" / "s0", "nyud", {"abs_rel": 40.0, "delta_1.25": 30.0}, align="median")
+    code, out = kbr_cli("eval", "table", tmp_path / "a", tmp_path / "b", "--ref", "b", "--out", tmp_path / "t")
+    assert code == 0 and "--ref b has no lsqr results" in out and "nan" not in out
