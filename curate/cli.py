@@ -23,10 +23,12 @@ from curate.config import bounds
 from curate.download.fetch import FORMAT, DownloadOptions, parse_extractor_args
 from curate.download.limiter import Limits
 from curate.executor import RayOptions, parse_resources
+from curate.import_cli import app as import_app
 from curate.manifest import ManifestError, read_manifest
 
 app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests.", no_args_is_help=True,
                   add_completion=False)
+app.add_typer(import_app, name="import")  # curate/import_cli.py: KITTI raw, Mannequin Challenge
 
 Opt = typer.Option
 BASE = {
