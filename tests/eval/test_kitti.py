@@ -127,3 +127,17 @@ def test_convert_help_points_at_the_layouts():
     assert code == 0 and "docs/datasets.md" in out and "kitti_eigen_zhou" in out
     doc = (Path(__file__).parents[2] / "docs" / "datasets.md").read_text()
     assert all(f"`{name}`" in doc for name in ("kitti_eigen", "kitti_eigen_zhou", "ddad", "nyud", "mannequin"))
+
+
+def test_kitti_eigen_scores_inside_the_garg_crop(tmp_path):
+    from eval.predict import save_preds
+    from eval.runner import run_score
+
+    src = tmp_path / "kitti_raw"
+    write_raw(src)
+    convert("kitti_eigen", src, tmp_path / "t.npz")
+    save_preds(tmp_path / "p.npz", np.ones((1, 10, 20)))
+    r = run_score(tmp_path / "p.npz", tmp_path / "t.npz", align="median")
+    # of the four returns, the two at the image's edge columns fall outside the crop
+    assert r["config"]["crop"] == "eigen" and r["config"]["max_depth"] == 80.0
+    assert r["per_image"][0]["n_pixels"] == 2 and r["metrics"]["abs_rel"] == pytest.approx(37.5)  # 15 m vs 10, 20
