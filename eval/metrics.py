@@ -7,6 +7,7 @@ key                  definition (p = prediction, t = target)          unit
 ===================  ==============================================  ========
 ``abs_rel``          mean(|p - t| / t)                                 %
 ``sq_rel``           mean((p - t)^2 / t^2)  (benchmark definition)     %
+``sq_rel_eigen``     mean((p - t)^2 / t)    (Eigen's, monodepth2's)    m
 ``rmse``             sqrt(mean((p - t)^2))                             m
 ``mae``              mean(|p - t|)                                     m
 ``log_rmse``         sqrt(mean(e^2)), e = log p - log t                100 log(m)
@@ -62,11 +63,12 @@ import numpy as np
 
 from eval.geometry import backproject
 
-DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "log_rmse", "mae", "inv_rmse", "log_si",
+DEPTH_KEYS = ("abs_rel", "sq_rel", "sq_rel_eigen", "rmse", "log_rmse", "mae", "inv_rmse", "log_si",
               "delta_1.25", "delta_1.25^2", "delta_1.25^3")
 CLOUD_THRESHOLDS_M = (0.05, 0.10, 0.20)
 CLOUD_KEYS = ("f_score_5", "f_score_10", "f_score_20", "precision_10", "recall_10", "chamfer")
-UNITS = {"abs_rel": "%", "sq_rel": "%", "rmse": "m", "mae": "m", "log_rmse": "100*log(m)", "log_si": "100*log(m)",
+UNITS = {"abs_rel": "%", "sq_rel": "%", "sq_rel_eigen": "m", "rmse": "m", "mae": "m", "log_rmse": "100*log(m)",
+         "log_si": "100*log(m)",
          "inv_rmse": "1/km", "delta_1.25": "%", "delta_1.25^2": "%", "delta_1.25^3": "%", "f_score_5": "%",
          "f_score_10": "%", "f_score_20": "%", "precision_10": "%", "recall_10": "%", "chamfer": "m",
          "edge_acc": "px", "edge_comp": "px", "dir_acc": "%", "dir_under": "%", "dir_over": "%"}
@@ -100,6 +102,7 @@ def depth_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
     return {
         "abs_rel": 100.0 * float(np.mean(np.abs(err) / t)),
         "sq_rel": 100.0 * float(np.mean(err**2 / t**2)),
+        "sq_rel_eigen": float(np.mean(err**2 / t)),  # the SqRel of the KITTI Eigen tables (monodepth2 and before)
         "rmse": float(np.sqrt(np.mean(err**2))),
         "log_rmse": 100.0 * float(np.sqrt(mean_log_sq)),
         "mae": float(np.mean(np.abs(err))),

@@ -127,8 +127,8 @@ MONODEPTH2: tuple[tuple[str, str], ...] = (
                   "monodepth2 scales each image by the median ratio (`--align median`), or by 5.4 for stereo "
                   "models (`--align 5.4`)"),
     ("units", "our abs_rel, log_rmse and delta are x100 monodepth2's (percent, 100 log); rmse is the same"),
-    ("sq_rel", "our sq_rel is the benchmark's mean((p-t)^2/t^2) in %; monodepth2's is mean((p-t)^2/t) in metres, "
-               "the one the authors' kitti_eigen results hold (their eigen metric set only)"),
+    ("sq_rel", "our sq_rel is the benchmark's mean((p-t)^2/t^2) in %; monodepth2's is mean((p-t)^2/t) in metres "
+               "(our sq_rel_eigen), the one the authors' kitti_eigen results hold (their eigen metric set only)"),
     ("camera", "the authors project each line's camera (l = 2, r = 3); monodepth2 always camera 2 (the Eigen test "
                "lines are all `l`, so the targets are the same)"),
     ("valid pixels", "the authors also drop pixels whose prediction is not positive; monodepth2 keeps them"),

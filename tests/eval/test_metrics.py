@@ -20,7 +20,7 @@ def test_perfect_prediction():
     t = np.random.default_rng(0).uniform(1, 50, 500)
     m = depth_metrics(t, t)
     assert set(m) == set(DEPTH_KEYS)
-    for k in ("abs_rel", "sq_rel", "rmse", "log_rmse", "mae", "inv_rmse", "log_si"):
+    for k in ("abs_rel", "sq_rel", "sq_rel_eigen", "rmse", "log_rmse", "mae", "inv_rmse", "log_si"):
         assert m[k] == pytest.approx(0, abs=1e-9)
     assert m["delta_1.25"] == m["delta_1.25^2"] == m["delta_1.25^3"] == 100
 
@@ -30,6 +30,7 @@ def test_constant_scale_error_hand_computed():
     m = depth_metrics(1.1 * t, t)
     assert m["abs_rel"] == pytest.approx(10.0)
     assert m["sq_rel"] == pytest.approx(1.0)  # 100 * 0.1^2
+    assert m["sq_rel_eigen"] == pytest.approx(0.01 * t.mean())  # mean((0.1 t)^2 / t), monodepth2's SqRel
     assert m["mae"] == pytest.approx(0.1 * t.mean())
     assert m["rmse"] == pytest.approx(0.1 * np.sqrt(np.mean(t**2)))
     assert m["log_rmse"] == pytest.approx(100 * np.log(1.1))
