@@ -8,20 +8,22 @@ image is there): a damaged one is ``not_extracted`` with the reason, and the nex
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pyarrow as pa
 
 from curate.config import CurateConfig
 from curate.frames import DONE, FAILED, verify
-from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_table
+from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_index
 from curate.intrinsics.camera import DISTORTION
 from curate.intrinsics.resolve import camera
 from curate.manifest import ManifestRow
 from curate.sampling import assign_shot_splits, assign_splits
 from curate.shots.contact import write_html, write_png
 from curate.state import Plan, plans
-from curate.status import OK
-from curate.util import atomic_write_json, read_json, redact_url
+from curate.status import IO_ERROR, OK
+from curate.util import read_json, redact_url
 
 
 def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:
@@ -92,11 +94,26 @@ def _scene_rows(p: Plan, part: pa.Table | None, cfg: CurateConfig) -> list[dict]
 
 def build_index(rows: list[ManifestRow], cfg: CurateConfig) -> tuple[pa.Table, pa.Table, pa.Table | None]:
     """Gather every row's committed records into ``index/{videos,frames}.parquet`` (+ ``scenes`` for CribsTV)."""
+    tables = assemble(rows, cfg)
+    write(cfg, *tables)
+    return tables
+
+
+def assemble(rows: list[ManifestRow], cfg: CurateConfig,
+             disk: dict[str, str] | None = None) -> tuple[pa.Table, pa.Table, pa.Table | None]:
+    """The ``videos``, ``frames`` and (CribsTV) ``scenes`` tables of every row's committed records (not written).
+
+    `disk`: ``{video_id: error}`` of the rows this run could not write (a full disk: nothing was committed for
+    them), shown as ``io_error`` without frames.
+    """
+    disk = disk or {}
     vrows, parts, scenes = [], [], []
     for p in plans(rows, cfg, warn=True):
         frames_dir = cfg.data_dir / "frames" / p.row.video_id
         done = read_json(frames_dir / DONE)
         vrow = _video_row(p, done, cfg)
+        if p.row.video_id in disk:
+            vrow.update(status=IO_ERROR, error=disk[p.row.video_id], n_frames=0, ts_repaired=None)
         vrows.append(vrow)
         part = None
         if vrow["status"] == OK:
@@ -108,16 +125,23 @@ def build_index(rows: list[ManifestRow], cfg: CurateConfig) -> tuple[pa.Table, p
                             "`kbr curate frames` to redo this video")
         if p.shots:
             scenes += _scene_rows(p, part, cfg)
-            write_html(p.row.video_id, p.shots, cfg.contact_dir)
-            write_png(p.row.video_id, p.shots, cfg.contact_dir)
+            try:
+                write_html(p.row.video_id, p.shots, cfg.contact_dir)
+                write_png(p.row.video_id, p.shots, cfg.contact_dir)
+            except OSError:  # a full disk: the sheets are for review and come back with the next run
+                pass
     videos = pa.Table.from_pylist(vrows, schema=VIDEOS)
     frames = pa.concat_tables(parts) if parts else FRAMES.empty_table()
-    out = index_dir(cfg.root, cfg.dataset)
-    write_table(videos, out / "videos.parquet")
-    write_table(frames, out / "frames.parquet")
-    scene_table = None
-    if cfg.kind == "cribstv":
-        scene_table = pa.Table.from_pylist(scenes, schema=SCENES)
-        write_table(scene_table, out / "scenes.parquet")
-    atomic_write_json(out / "config.json", cfg.to_dict())
+    scene_table = pa.Table.from_pylist(scenes, schema=SCENES) if cfg.kind == "cribstv" else None
     return videos, frames, scene_table
+
+
+def write(cfg: CurateConfig, videos: pa.Table, frames: pa.Table, scenes: pa.Table | None) -> None:
+    """Write the index tables and ``config.json`` of one build as a pair (`curate.index.write_index`).
+
+    Raises:
+        OSError: a full disk or another write error; the previous index is then left as it was.
+    """
+    tables = {"videos": videos, "frames": frames, **({"scenes": scenes} if scenes is not None else {})}
+    config = (json.dumps(cfg.to_dict(), indent=2, sort_keys=True, default=str) + "\n").encode()
+    write_index(index_dir(cfg.root, cfg.dataset), tables, {"config.json": config})

@@ -337,6 +337,9 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
         raise _fail(str(e)) from None
     s = outcome["stats"]  # report/stats.json, written by `run` while it held the dataset's lock
     print_summary(s, cfg.dataset, console, kind=cfg.kind, split_gap=cfg.split_gap)
+    if outcome.get("index_error"):  # a full disk: one line, the previous index kept
+        typer.echo(f"error: {outcome['index_error']}", err=True)
+        raise typer.Exit(1)
     raise typer.Exit(_exit_status(rows, cfg, stages, s))
 
 
@@ -383,6 +386,28 @@ def intrinsics(manifest: Path, opts: dict) -> None:
 def index(manifest: Path, opts: dict) -> None:
     """Rebuild the Parquet indexes from what the other stages committed (frame options must match)."""
     _run(manifest, opts, ())
+
+
+@app.command()
+def verify(data: Annotated[Path, typer.Argument(help="ROOT/<dataset>: a curated dataset")],
+           repair: Annotated[bool, Opt("--repair", help="re-extract the videos with damaged images whose source "
+                                       "still matches its checksum")] = False,
+           jobs: Annotated[int, Opt("--jobs", "-j", min=1, help="threads decoding images")] = 2) -> None:
+    """Decode every stored image; mark the videos whose images fail (with --repair, re-extract them).
+
+    Exit 0 when every image decodes (or was repaired), 1 when damaged videos remain (marked: the index lists them
+    as not_extracted and the next frames run redoes them), 2 when DATA is not a curated dataset or is busy.
+    """
+    from curate.util import LockError
+    from curate.verify import VerifyError, verify_dataset
+
+    try:
+        report = verify_dataset(data, repair=repair, jobs=jobs)
+    except (VerifyError, LockError) as e:
+        raise _fail(str(e)) from None
+    for line in report["lines"]:
+        typer.echo(line)
+    raise typer.Exit(1 if report["left"] else 0)
 
 
 @app.command()

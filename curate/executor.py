@@ -22,8 +22,8 @@ from typing import Protocol, TypeVar
 from rich.console import Console
 
 from curate.download.limiter import DownloadLimiter, Limits
-from curate.status import CRASHED, LOST, StageResult
-from curate.util import die_with_parent, release_inherited_locks
+from curate.status import CRASHED, IO_ERROR, LOST, StageResult
+from curate.util import die_with_parent, disk_error, release_inherited_locks
 
 GiB = 1 << 30
 EXECUTORS = ("local", "ray")
@@ -149,6 +149,11 @@ def parse_resources(items: tuple[str, ...]) -> tuple[tuple[str, Resources], ...]
     return tuple(out)
 
 
+def raised_row(task: Task, e: BaseException) -> StageResult:
+    """The row of a task whose worker raised `e`: ``io_error`` for a disk's fault (full disk), else a bug."""
+    return lost_row(task, f"{type(e).__name__}: {e}", IO_ERROR if disk_error(e) else CRASHED)
+
+
 def lost_row(task: Task, error: str, status: str = LOST) -> StageResult:
     """The row of a task the executor could not get a result for (`LOST` or `CRASHED`)."""
     first = error.strip().splitlines()[0][:500] if error.strip() else "worker lost"
@@ -211,8 +216,8 @@ class LocalExecutor:
             for i, task in enumerate(tasks):
                 try:
                     result = fn(task)
-                except Exception as e:  # fn raised: a bug, reported in the row; the other videos go on
-                    result = lost_row(task, f"{type(e).__name__}: {e}", CRASHED)
+                except Exception as e:  # fn raised: a bug (or a full disk), reported in the row; the others go on
+                    result = raised_row(task, e)
                 yield i, result
             return
         todo, error = list(range(len(tasks))), ""
@@ -228,8 +233,8 @@ class LocalExecutor:
                         broken.append(i)
                         error = f"worker process died: {type(e).__name__}: {e}"
                         continue
-                    except Exception as e:  # fn raised: a bug, reported in the row, not retried
-                        result = lost_row(tasks[i], f"{type(e).__name__}: {e}", CRASHED)
+                    except Exception as e:  # fn raised: a bug (or a full disk), reported in the row, not retried
+                        result = raised_row(tasks[i], e)
                     yield i, result
             if not broken:
                 return

@@ -118,16 +118,27 @@ def write_table(table: pa.Table, path: Path) -> None:
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    pq.write_table(table.replace_schema_metadata({**(table.schema.metadata or {}),
-                                                  b"kbr_schema_version": SCHEMA_VERSION.encode()}), tmp)
-    fd = os.open(tmp, os.O_RDONLY)
     try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        pq.write_table(table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                                      b"kbr_schema_version": SCHEMA_VERSION.encode()}), tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except BaseException:  # a full disk: no (zero-byte) temporary file stays behind
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
-    try:  # the rename itself (curate.util.fsync_dir; not imported, so this module needs pyarrow alone)
-        dfd = os.open(path.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    _fsync_dir(path.parent)  # the rename itself
+
+
+GENERATION = b"kbr_index_generation"  # schema metadata: one id shared by the tables of one index build
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:  # (curate.util.fsync_dir; not imported, so this module needs pyarrow alone)
+        dfd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     except OSError:
         return
     try:
@@ -136,6 +147,66 @@ def write_table(table: pa.Table, path: Path) -> None:
         pass
     finally:
         os.close(dfd)
+
+
+def write_index(folder: Path, tables: dict[str, pa.Table], extra: dict[str, bytes] | None = None) -> str:
+    """Write the tables of one index build (``{"videos": t, "frames": t, ...}``) as a pair: all of them or none.
+
+    Every table (and each `extra` file, e.g. ``config.json``) is written to a temporary name and fsync'ed
+    first; only when all are on disk are they renamed into place. A full disk (or any error) while writing
+    leaves the previous files untouched and no temporary file behind. Each table carries the build's id in
+    its schema metadata (`GENERATION`), so a reader can tell a matched pair (`index_problem`).
+
+    Returns:
+        The build's generation id.
+    """
+    import uuid
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    generation = uuid.uuid4().hex
+    done: list[tuple[Path, Path]] = []
+    try:
+        for name, table in tables.items():
+            tmp = folder / f".tmp-{os.getpid()}-{name}.parquet"
+            done.append((tmp, folder / f"{name}.parquet"))
+            meta = {**(table.schema.metadata or {}), b"kbr_schema_version": SCHEMA_VERSION.encode(),
+                    GENERATION: generation.encode()}
+            pq.write_table(table.replace_schema_metadata(meta), tmp)
+        for name, data in (extra or {}).items():
+            tmp = folder / f".tmp-{os.getpid()}-{name}"
+            done.append((tmp, folder / name))
+            with open(tmp, "wb") as f:
+                f.write(data)
+        for tmp, _ in done:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+    except BaseException:
+        for tmp, _ in done:
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, path in done:
+        os.replace(tmp, path)
+    _fsync_dir(folder)
+    return generation
+
+
+def index_problem(root: Path, dataset: str) -> str | None:
+    """None when the index tables of a dataset belong to one build (or predate build ids), else why not."""
+    folder = index_dir(root, dataset)
+    seen = {}
+    for name in ("videos", "frames", "scenes"):
+        if (folder / f"{name}.parquet").is_file():
+            meta = pq.read_schema(folder / f"{name}.parquet").metadata or {}
+            seen[name] = meta.get(GENERATION)
+    ids = {g for g in seen.values() if g is not None}
+    if len(ids) > 1 or (ids and None in seen.values()):
+        return (f"{folder}: {', '.join(f'{n}.parquet' for n in seen)} come from different index builds (a run "
+                "was killed while renaming them): run `kbr curate index` to rebuild them")
+    return None
 
 
 def read_frames(root: Path, dataset: str) -> pa.Table:

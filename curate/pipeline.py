@@ -21,7 +21,8 @@ from pathlib import Path
 import pyarrow as pa
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from curate.assemble import build_index
+from curate.assemble import assemble
+from curate.assemble import write as write_index
 from curate.config import CurateConfig
 from curate.download.fetch import DownloadTask, fetch_video, invalidate, sweep_cookie_copies
 from curate.download.limiter import Limits
@@ -36,7 +37,7 @@ from curate.ray_executor import RayExecutor
 from curate.report import stats, write_report
 from curate.shots.detect import detect_video
 from curate.state import plans
-from curate.status import OK, RERUN
+from curate.status import IO_ERROR, OK, RERUN
 from curate.util import atomic_write_json, read_json, run_lock, sweep_tmp
 
 
@@ -57,8 +58,14 @@ def run_pool(fn: Callable[[T], StageResult], tasks: Sequence[T], ex: Executor, l
 
 
 def _mark(path: Path, res: StageResult, record: dict) -> None:
-    """Commit an executor-made failure (`RERUN`: the worker died or raised) where the stage keeps its records."""
-    atomic_write_json(path, {**record, "status": res["status"], "error": res["error"]})
+    """Commit an executor-made failure (`RERUN`: the worker died or raised) where the stage keeps its records.
+
+    On a full disk nothing is marked: the row says it, and the next run redoes the video all the same.
+    """
+    try:
+        atomic_write_json(path, {**record, "status": res["status"], "error": res["error"]})
+    except OSError:
+        pass
 
 
 def _describe(result: StageResult) -> str:
@@ -73,7 +80,10 @@ def download_stage(rows: list[ManifestRow], cfg: CurateConfig, ex: Executor) -> 
     tasks = [DownloadTask(row, cfg.videos_dir, cfg.download, limiter) for row in rows]
     results = run_pool(fetch_video, tasks, ex, "download")
     if limiter is not None:
-        atomic_write_json(cfg.data_dir / "report" / "downloads.json", download_report(limiter.stats(), cfg))
+        try:
+            atomic_write_json(cfg.data_dir / "report" / "downloads.json", download_report(limiter.stats(), cfg))
+        except OSError:  # a full disk: the rows say so; this report comes back with the next run
+            pass
     for task, res in zip(tasks, results):
         if res["status"] not in RERUN:
             continue
@@ -284,6 +294,7 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
         for trash in (cfg.data_dir / "frames").glob(".tmp-old-*"):  # replaced frames a killed run did not delete
             shutil.rmtree(trash, ignore_errors=True)
         repaired: list[dict] = []
+        disk: dict[str, str] = {}  # video_id -> error of the rows a full disk stopped this run
         if work:
             ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits, cfg.worker_retries, gpu_probe)
             try:
@@ -291,13 +302,20 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
                     results = STAGE_FUNCTIONS[stage](rows, cfg, ex)
                     repaired += [{"video_id": r["video_id"], "reason": r["repaired"]} for r in results
                                  if r.get("repaired")]
+                    disk.update({r["video_id"]: r["error"] for r in results if r["status"] == IO_ERROR})
             finally:
                 ex.close()
-        tables = build_index(rows, cfg)
+        tables = assemble(rows, cfg, disk)
         summary = stats(*tables[:2], float(cfg.fps), tables[2], repaired=repaired)
-        write_report(summary, cfg.data_dir)  # still under the lock, like every other file of the dataset
+        problem = None
+        try:
+            write_index(cfg, *tables)  # both tables or neither
+            write_report(summary, cfg.data_dir)  # still under the lock, like every other file of the dataset
+        except OSError as e:  # a full disk: the previous index stays, the summary says so in one line
+            problem = (f"the index under {index_dir(cfg.root, cfg.dataset)} was not updated ({e.strerror or e}); "
+                       "the previous one is kept: free space and rerun")
         if outcome is not None:
-            outcome.update(repaired=repaired, stats=summary)
+            outcome.update(repaired=repaired, stats=summary, index_error=problem)
         return tables
 
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 
 from curate.download.limiter import DownloadLimiter, Limits
-from curate.executor import STAGE_RESOURCES, ExecutorError, GiB, RayOptions, Resources, T, console, lost_row
-from curate.status import CRASHED, StageResult
+from curate.executor import STAGE_RESOURCES, ExecutorError, GiB, RayOptions, Resources, T, console, lost_row, raised_row
+from curate.status import StageResult
 
 
 def ray_request(want: Resources, largest: dict, gpu_usable: bool) -> tuple[dict, bool]:
@@ -144,7 +144,7 @@ class RayExecutor:
                 try:
                     yield i, ray.get(ref)
                 except ray.exceptions.RayTaskError as e:  # fn raised: a bug, not retried (retry_exceptions=False)
-                    yield i, lost_row(tasks[i], f"{type(e.cause).__name__}: {e.cause}", CRASHED)
+                    yield i, raised_row(tasks[i], e.cause)
                 except ray.exceptions.RayError as e:  # the worker died more often than max_retries
                     yield i, lost_row(tasks[i], f"{type(e).__name__}: {e}")
 

@@ -24,6 +24,7 @@ class StageResult(_StageResultRequired, total=False):
 OK = "ok"
 LOST = "worker_lost"  # the worker process died (killed, out of memory) more often than the executor retries
 CRASHED = "worker_error"  # the worker function raised (a bug): reported, not retried within the run
+IO_ERROR = "io_error"  # the disk's fault (full, read-only): retried by the next run
 RERUN = frozenset({LOST, CRASHED})  # recorded by the executor, not the worker: a later run always redoes them
 CORRUPT_UPSTREAM = "corrupt_upstream"  # a URL whose file came corrupt in 3 fresh downloads (curate.download.fetch)
 LINK_LOCAL = "link_local"  # a URL host that resolves to a link-local address (curate.download.fetch)
@@ -35,6 +36,7 @@ LONG_BACKOFF = frozenset({"rate_limited", "bot_check"})
 
 # First match wins: the specific YouTube phrasings before the generic HTTP ones.
 _RULES: list[tuple[str, str]] = [
+    (r"No space left on device|Disk quota exceeded|Errno 28\b|Read-only file system", "io_error"),  # ours, not theirs
     (r"not a bot|confirm you.re not a bot|captcha", "bot_check"),
     (r"HTTP Error 429|Too Many Requests|rate.?limit|try again later", "rate_limited"),
     (r"private video|video is private", "private"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -26,6 +27,14 @@ def redact_url(text: str) -> str:
     with credentials must not land there.
     """
     return re.sub(r"(\w[\w+.-]*://[^/@:\s]*):[^/@\s]*@", r"\1:***@", text)
+
+
+DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EROFS})
+
+
+def disk_error(e: BaseException) -> bool:
+    """Whether `e` is the disk's fault (full, over quota, read-only, failing), not the video's or a bug's."""
+    return isinstance(e, OSError) and e.errno in DISK_ERRNOS
 
 
 def tmp_name(path: Path) -> Path:
@@ -65,10 +74,14 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write `data` to `path` so that a reader (or a reboot) sees the old file or the new one, never half of it."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_name(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:  # a full disk: no (zero-byte) temporary file stays behind
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
     fsync_dir(path.parent)
 
@@ -256,8 +269,11 @@ def run_lock(data_dir: Path, wait: bool = False, on_wait: Callable[[str], None] 
         _HELD.add(fd)
         stamp = {"pid": os.getpid(), "host": socket.gethostname(),
                  "started": datetime.now().astimezone().isoformat(sep=" ", timespec="seconds")}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(stamp) + "\n").encode(), 0)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(stamp) + "\n").encode(), 0)
+        except OSError:  # a full disk: the lock holds all the same, only its holder's name is missing
+            pass
         yield path
     finally:
         _HELD.discard(fd)

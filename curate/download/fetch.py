@@ -29,8 +29,8 @@ from urllib.parse import urlparse
 
 from curate.download.limiter import Limits, slot
 from curate.manifest import ManifestRow, link_local
-from curate.status import CORRUPT_UPSTREAM, LINK_LOCAL, LONG_BACKOFF, OK, StageResult, classify, is_permanent
-from curate.util import atomic_write_json, commit, file_stamp, pid_alive, read_json, redact_url, sha256_file
+from curate.status import CORRUPT_UPSTREAM, IO_ERROR, LINK_LOCAL, LONG_BACKOFF, OK, StageResult, classify, is_permanent
+from curate.util import atomic_write_json, commit, disk_error, file_stamp, pid_alive, read_json, redact_url, sha256_file
 from curate.video import VideoError, probe
 
 # itag 136 is YouTube's 1280x720 H.264 video-only stream, the one the paper used; then any 720p H.264
@@ -282,7 +282,7 @@ def _probe_record(file: Path) -> dict:
     return {"duration_s": p.duration_s, "fps": p.fps, "width": p.width, "height": p.height, "vcodec": p.vcodec}
 
 
-def _verified(file: Path, rec: dict) -> bool:
+def verified(file: Path, rec: dict) -> bool:
     """True when `file` is the one `rec` describes; the checksum is recomputed only if size/mtime moved."""
     if not file.is_file():
         return False
@@ -304,7 +304,7 @@ def _finish(rec: dict, file: Path) -> dict:
 
 def _local(task: DownloadTask, prev: dict) -> dict:
     file = task.row.path
-    if prev.get("status") == OK and _verified(file, prev):
+    if prev.get("status") == OK and verified(file, prev):
         return prev
     rec = {"video_id": task.row.video_id, "file": str(file), "downloader_version": "local", "format_id": None,
            "attempts": prev.get("attempts", 0) + 1}
@@ -314,13 +314,25 @@ def _local(task: DownloadTask, prev: dict) -> dict:
 
 
 def fetch_video(task: DownloadTask) -> StageResult:
-    """Make sure one manifest row's video is on disk and verified; write and return its record."""
+    """Make sure one manifest row's video is on disk and verified; write and return its record.
+
+    A full disk (or another write error) is an ``io_error`` row, not committed: the next run tries again.
+    """
+    try:
+        return _fetch(task)
+    except OSError as e:
+        if not disk_error(e):
+            raise
+        return {"video_id": task.row.video_id, "status": IO_ERROR, "error": redact_url(f"{type(e).__name__}: {e}")}
+
+
+def _fetch(task: DownloadTask) -> StageResult:
     row, opts = task.row, task.options
     rec_path = task.videos_dir / f"{row.video_id}.json"
     prev = read_json(rec_path) or {}
     if row.path is not None:
         rec = _local(task, prev)
-    elif prev.get("status") == OK and prev.get("file") and _verified(task.videos_dir / prev["file"], prev):
+    elif prev.get("status") == OK and prev.get("file") and verified(task.videos_dir / prev["file"], prev):
         rec = prev
     elif prev.get("status") and is_permanent(prev["status"]) and not opts.retry_failed:
         rec = prev
@@ -346,6 +358,9 @@ def _download(task: DownloadTask, prev: dict) -> dict:
         delay = _backoff(n, status, opts)
         if status in LONG_BACKOFF and task.limiter is not None:
             task.limiter.pause(delay)  # the egress IP is flagged: every worker waits, not just this one
+        if status == IO_ERROR:  # a full disk: the partial file would keep it full (and the index unwritten)
+            shutil.rmtree(work, ignore_errors=True)
+            return rec
         if is_permanent(status) or n == opts.retries:
             shutil.rmtree(work, ignore_errors=True) if is_permanent(status) else None
             return rec
