@@ -225,6 +225,16 @@ def test_corrupt_image_is_a_status(tmp_path):
     assert all(v["status"] == "ok" for v in videos if v is not row)
 
 
+def test_corrupt_jpeg_is_a_status(tmp_path):
+    src, splits = make_mannequin(tmp_path)
+    bad = src / "train" / "a0" / "00004.jpg"
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size * 2 // 3])
+    r = run("mannequin", src, "--splits", splits, "--root", tmp_path / "data")
+    assert r.exit_code == 1 and str(bad) in r.output, r.output
+    videos, frames = tables(tmp_path / "data", "mannequin")
+    assert [v["video_id"] for v in videos if v["status"] == "corrupt"] == ["a0"] and len(frames) == 21
+
+
 def test_lock_held(tmp_path):
     from curate.util import run_lock
 
