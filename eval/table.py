@@ -46,7 +46,7 @@ PUBLISHED_METRICS = {"AbsRel": "abs_rel", "SqRel": "sq_rel", "RMSE": "rmse", "Lo
                      r"$\delta_{.25^2}$": "delta_1.25^2", r"$\delta_{.25^3}$": "delta_1.25^3",
                      "F-Score (5)": "f_score_5", "F-Score (10)": "f_score_10", "F-Score (20)": "f_score_20",
                      "Chamfer": "chamfer", "EdgeAcc": "edge_acc", "EdgeComp": "edge_comp", "DirAcc": "dir_acc",
-                     "Dir (-)": "dir_under", "Dir (+)": "dir_over"}
+                     "Dir (-)": "dir_under", "Dir (+)": "dir_over", "SqRelEigen": "sq_rel_eigen"}
 EDGE_ONLY = {"edge_acc", "edge_comp", "dir_acc", "dir_under", "dir_over"}  # computed in the edge pass only
 # Legacy names of some external baselines' files, merged as generate_tables.py ``filter_df`` does.
 LEGACY_METRICS = {"F-Score": ("f_score_10", 1.0), r"$\delta < 1.25$": ("delta_1.25", 100.0)}
@@ -110,6 +110,22 @@ def published_metrics(data: dict) -> dict[str, float]:
     for key, (ours, factor) in LEGACY_METRICS.items():
         if key in data and ours not in out and isinstance(data[key], (int, float)):
             out[ours] = factor * float(data[key])
+    return out
+
+
+def eigen_set_to_benchmark_units(data: dict) -> dict:
+    """A results file of the authors' Eigen metric set alone, in the units of our keys.
+
+    ``cfg/eval/kitti_eigen.yaml`` asks for the ``eigen`` and ``pointcloud`` sets, not ``benchmark``: its AbsRel is a
+    fraction, its LogRMSE not x 100, and its SqRel is Eigen's mean((p-t)^2/t). They become AbsRel and LogRMSE x 100
+    and ``SqRelEigen`` (our ``sq_rel_eigen``).
+    """
+    out = dict(data)
+    for key in ("AbsRel", "LogRMSE"):
+        if isinstance(out.get(key), (int, float)):
+            out[key] = 100.0 * out[key]
+    if "SqRel" in out:
+        out["SqRelEigen"] = out.pop("SqRel")
     return out
 
 
@@ -211,6 +227,8 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
             for path in files.get((dataset, used), []):
                 data = _load_yaml(path)
                 if isinstance(data, dict):
+                    if dataset == "kitti_eigen" and "MAE" not in data:
+                        data = eigen_set_to_benchmark_units(data)
                     mine.append({"model": model, "dataset": dataset, "metrics": published_metrics(data),
                                  "path": str(path), "protocol": "kbr", "align": used})
         have = {r["dataset"] for r in mine}

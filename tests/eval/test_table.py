@@ -69,7 +69,8 @@ def test_writers(results, tmp_path):
 def test_errors(results):
     with pytest.raises(ValueError, match="--ref"):
         build_table(load_results([str(results / "a")]), ref="zzz")
-    with pytest.raises(ValueError, match="no metrics files"):
+    with pytest.raises(ValueError, match="no metrics files"), pytest.warns(UserWarning, match="a: no median results; "
+                                                                                            "found lsqr"):
         build_table(load_results([str(results / "a")], align="median"), ref="a")
     with pytest.raises(FileNotFoundError):
         load_results([str(results / "nope")])

@@ -81,8 +81,9 @@ def test_a_model_scored_another_way_is_named(tmp_path):
     md = (tmp_path / "t" / "table.md").read_text()
     assert "| constant | - | - | - | - |" in md  # a missing row is `-`, never 0 or nan
     # the chart leaves the missing bar out; table.png draws the table itself
-    paths = write_table(build_table(load_results([str(tmp_path / "kbr_model"), str(tmp_path / "constant")]),
-                                    "kbr_model"), tmp_path / "u")
+    with pytest.warns(UserWarning, match="constant: no lsqr results"):
+        records = load_results([str(tmp_path / "kbr_model"), str(tmp_path / "constant")])
+    paths = write_table(build_table(records, "kbr_model"), tmp_path / "u")
     assert Image.open(paths["png"]).size[0] > 300 and paths["chart"].is_file()
 
 
@@ -105,3 +106,15 @@ def test_a_reference_without_results_is_named(tmp_path):
     write(tmp_path / "b" / "s0", "nyud", {"abs_rel": 40.0, "delta_1.25": 30.0}, align="median")
     code, out = kbr_cli("eval", "table", tmp_path / "a", tmp_path / "b", "--ref", "b", "--out", tmp_path / "t")
     assert code == 0 and "--ref b has no lsqr results" in out and "nan" not in out
+
+
+def test_a_published_kitti_eigen_file_is_read_in_our_units(tmp_path):
+    # cfg/eval/kitti_eigen.yaml scores the eigen set only: AbsRel a fraction, SqRel Eigen's, LogRMSE not x 100
+    res = tmp_path / "results" / "kbr" / "base" / "042" / "results"
+    res.mkdir(parents=True)
+    (res / "kitti_eigen_last_lsqr.yaml").write_text("AbsRel: 0.105\nSqRel: 0.75\nRMSE: 4.5\nLogRMSE: 0.18\n")
+    (res / "kitti_eigen_benchmark_last_lsqr.yaml").write_text("AbsRel: 6.84\nSqRel: 2.7\nMAE: 1.5\n")
+    records = {r["dataset"]: r["metrics"] for r in load_results(published_models(tmp_path / "results" / "kbr"))}
+    assert records["kitti_eigen"] == {"abs_rel": pytest.approx(10.5), "sq_rel_eigen": 0.75, "rmse": 4.5,
+                                      "log_rmse": pytest.approx(18.0)}
+    assert records["kitti_eigen_benchmark"] == {"abs_rel": 6.84, "sq_rel": 2.7, "mae": 1.5}
