@@ -79,7 +79,13 @@ def predict_cmd(
         run_predict(ckpt, input_, out, _parse_size(size), viz, batch_size, device, _parse_range(viz_range))
     except (FileNotFoundError, ValueError) as e:
         raise _fail(str(e)) from None
-    typer.echo(f"{out}: predictions written" + (f"; visualisations in {viz}" if viz else ""))
+    import numpy as np
+
+    with np.load(out) as z:
+        sizes = sorted({tuple(x) for x in z["shape"].tolist()}) if "shape" in z.files else []
+    mixed = (f" at {len(sizes)} sizes ({', '.join(f'{h}x{w}' for h, w in sizes)}: zero-padded, each true size in "
+             "'shape')") if sizes else ""
+    typer.echo(f"{out}: predictions written{mixed}" + (f"; visualisations in {viz}" if viz else ""))
 
 
 def _summary(result: dict) -> str:

@@ -136,7 +136,7 @@ def test_a_folder_of_mixed_sizes_predicts_each_at_its_own_size(tmp_path, tiny_mo
     Image.fromarray(np.zeros((330, 200, 3), np.uint8)).save(folder / "b_portrait.png")
     Image.fromarray(np.zeros((210, 340, 3), np.uint8)).save(folder / "c_landscape.png")
     res = CliRunner().invoke(app, ["eval", "predict", str(tiny_model), str(folder), "--out", str(tmp_path / "p.npz")])
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 0 and "at 2 sizes (384x224, 384x640: zero-padded" in res.output, res.output
     with np.load(tmp_path / "p.npz") as z:  # padded to the largest, the true sizes in `shape`
         assert z["pred"].shape == (3, 384, 640) and z["shape"].tolist() == [[384, 640], [384, 224], [384, 640]]
         assert z["size"].tolist() == [[384, 640], [384, 224], [384, 640]]
