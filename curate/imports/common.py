@@ -2,10 +2,10 @@
 
 An importer turns its layout into :class:`Video` and :class:`Frame` records, checking everything it can without
 decoding (folders, split lines, calibrations, listed frames on disk) and raising :class:`ImportInputError` (one
-line, naming the file) before anything is written. :func:`write_index` then takes the dataset's run lock, opens
+line, naming the file) before anything is written. :func:`index_images` then takes the dataset's run lock, opens
 every image once (``--jobs`` processes), optionally transcodes it to JPEG, and writes ``index/{frames,videos}.parquet``
-and ``index/config.json`` with the atomic table writer. An unreadable image is left out of the frames table and
-its video's row says so (status ``corrupt``); the run exits 1 then.
+and ``index/config.json`` as one build (``curate.index.write_index``: all of them or none). An unreadable image is
+left out of the frames table and its video's row says so (status ``corrupt``); the run exits 1 then.
 
 Frames' ``path`` is absolute when the image stays where the source has it (the training side joins it to the data
 root, which leaves an absolute path as it is), and relative to the root when it was transcoded under
@@ -14,6 +14,7 @@ root, which leaves an absolute path as it is), and relative to the root when it 
 
 from __future__ import annotations
 
+import json
 import os
 from collections import Counter
 from collections.abc import Iterable
@@ -24,8 +25,8 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from curate.index import FRAMES, VIDEOS, index_dir, write_table
-from curate.util import atomic_write_json, commit, die_with_parent, run_lock, sweep_tmp, tmp_name
+from curate.index import FRAMES, VIDEOS, index_dir, write_index
+from curate.util import commit, die_with_parent, run_lock, sweep_tmp, tmp_name
 
 SPLIT_FILES = {"train": "train_files.txt", "val": "val_files.txt", "test": "test_files.txt"}
 PRECEDENCE = ("test", "val", "train")  # a frame listed in two split files keeps the first: test is never a target
@@ -191,7 +192,7 @@ def _video_row(v: Video, rows: list[dict], bad: list[tuple[Path, str]], n_bytes:
             "k_error": None, "k_registered": None, "ts_repaired": None}
 
 
-def write_index(root: Path, dataset: str, videos: list[Video], frames: list[Frame], settings: dict, *,
+def index_images(root: Path, dataset: str, videos: list[Video], frames: list[Frame], settings: dict, *,
                 jobs: int = 1, transcode: str | None = None, jpeg_quality: int = 95, wait: bool = False) -> dict:
     """Check every image and write ``ROOT/<dataset>/index/{frames,videos}.parquet`` + ``config.json``.
 
@@ -245,12 +246,12 @@ def write_index(root: Path, dataset: str, videos: list[Video], frames: list[Fram
         vrows = [_video_row(v, by_video[v.video_id], bad[v.video_id], n_bytes[v.video_id]) for v in videos]
         frows = [r for v in videos for r in sorted(by_video[v.video_id], key=lambda r: r["frame"])]
         idx = index_dir(root, dataset)
-        write_table(pa.Table.from_pylist(frows, schema=FRAMES), idx / "frames.parquet")
-        write_table(pa.Table.from_pylist(vrows, schema=VIDEOS), idx / "videos.parquet")
-        atomic_write_json(idx / "config.json", {
-            **settings, "dataset": dataset, "transcode": transcode,
-            "jpeg_quality": jpeg_quality if transcode else None,
-            "imported": datetime.now().astimezone().isoformat(sep=" ", timespec="seconds")})
+        config = {**settings, "dataset": dataset, "transcode": transcode,
+                  "jpeg_quality": jpeg_quality if transcode else None,
+                  "imported": datetime.now().astimezone().isoformat(sep=" ", timespec="seconds")}
+        write_index(idx, {"frames": pa.Table.from_pylist(frows, schema=FRAMES),
+                          "videos": pa.Table.from_pylist(vrows, schema=VIDEOS)},
+                    {"config.json": (json.dumps(config, indent=2, sort_keys=True, default=str) + "\n").encode()})
     splits = Counter(r["split"] for r in frows)
     return {"videos": len(vrows), "corrupt": sum(1 for r in vrows if r["status"] != "ok"), "frames": len(frows),
             "bad": sum(len(b) for b in bad.values()), "splits": dict(splits), "index": idx,

@@ -30,8 +30,8 @@ from curate.imports.common import (
     check_run,
     folder,
     frame_number,
+    index_images,
     read_splits,
-    write_index,
 )
 
 CAMS = {"l": "image_02", "r": "image_03"}
@@ -126,11 +126,11 @@ def import_kitti(src: Path, splits: Path, root: Path, dataset: str = "kitti", **
         splits: the folder of the split files.
         root: the data root.
         dataset: the dataset's folder name under `root`.
-        **options: :func:`curate.imports.common.write_index`'s ``jobs``, ``transcode``, ``jpeg_quality``, ``wait``.
+        **options: :func:`curate.imports.common.index_images`'s ``jobs``, ``transcode``, ``jpeg_quality``, ``wait``.
 
     Returns:
-        :func:`~curate.imports.common.write_index`'s summary, with ``twice`` (split lines naming a frame again).
+        :func:`~curate.imports.common.index_images`'s summary, with ``twice`` (split lines naming a frame again).
     """
     videos, frames, twice = collect(Path(src), Path(splits))
     settings = {"kind": "kitti", "source": str(Path(src).resolve()), "splits": str(Path(splits).resolve())}
-    return {**write_index(root, dataset, videos, frames, settings, **options), "twice": twice}
+    return {**index_images(root, dataset, videos, frames, settings, **options), "twice": twice}

@@ -27,8 +27,8 @@ from curate.imports.common import (
     check_run,
     folder,
     frame_number,
+    index_images,
     read_splits,
-    write_index,
 )
 
 CALIB = "calibration.txt"
@@ -129,12 +129,12 @@ def import_mannequin(src: Path, splits: Path, root: Path, dataset: str = "manneq
         splits: the folder of the split files.
         root: the data root.
         dataset: the dataset's folder name under `root`.
-        **options: :func:`curate.imports.common.write_index`'s ``jobs``, ``transcode``, ``jpeg_quality``, ``wait``.
+        **options: :func:`curate.imports.common.index_images`'s ``jobs``, ``transcode``, ``jpeg_quality``, ``wait``.
 
     Returns:
-        :func:`~curate.imports.common.write_index`'s summary, with ``twice`` (split lines naming a frame again) and
+        :func:`~curate.imports.common.index_images`'s summary, with ``twice`` (split lines naming a frame again) and
         ``no_K`` (images the calibration does not cover: indexed without K).
     """
     videos, frames, twice, no_K = collect(Path(src), Path(splits))
     settings = {"kind": "mannequin", "source": str(Path(src).resolve()), "splits": str(Path(splits).resolve())}
-    return {**write_index(root, dataset, videos, frames, settings, **options), "twice": twice, "no_K": no_K}
+    return {**index_images(root, dataset, videos, frames, settings, **options), "twice": twice, "no_K": no_K}

@@ -113,6 +113,9 @@ def test_kitti_layout(tmp_path):
     assert (f["fx"], f["fy"], f["cx"], f["cy"]) == pytest.approx((fx / 2, fy / 2, cx / 2, cy / 2))
     cfg = json.loads((root / "kitti" / "index" / "config.json").read_text())
     assert cfg["kind"] == "kitti" and cfg["transcode"] is None
+    from curate.index import index_problem
+
+    assert index_problem(root, "kitti") is None  # the tables of one build
 
     from train.data import DatasetSpec, SupportDataset
 
