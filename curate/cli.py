@@ -140,10 +140,8 @@ def _with(*groups: dict):
     def wrap(fn):
         @functools.wraps(fn)
         def command(ctx: typer.Context, manifest: Path, **opts):
-            sources = {n: ctx.get_parameter_source(n) for n in opts}  # what the user typed (`_as_curated`)
-            opts["_given"] = frozenset(n for n, src in sources.items() if src and src.name not in
-                                       ("DEFAULT", "DEFAULT_MAP"))
-            return fn(manifest, opts)
+            src = {n: ctx.get_parameter_source(n) for n in opts}  # what the user typed (`curate.curated`)
+            return fn(manifest, {**opts, "_given": frozenset(n for n in src if src[n].name == "COMMANDLINE")})
 
         params = [inspect.Parameter("ctx", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context),
                   inspect.Parameter("manifest", inspect.Parameter.POSITIONAL_OR_KEYWORD,
@@ -238,8 +236,8 @@ def _writable(cfg) -> None:
 
 def _exit_status(rows: list, cfg, stages: tuple[str, ...], s: dict) -> int:
     """0 when every row is ``ok``, else 1; a download-only run counts the downloads (frames come later)."""
-    if stages != ("download",):
-        return 0 if s["videos"]["ok"] == s["videos"]["total"] else 1
+    if stages != ("download",) or s.get("index_error"):  # (the index not written: a full disk)
+        return 0 if s["videos"]["ok"] == s["videos"]["total"] and not s.get("index_error") else 1
     from curate.pipeline import console
     from curate.status import OK
     from curate.util import read_json
@@ -249,45 +247,18 @@ def _exit_status(rows: list, cfg, stages: tuple[str, ...], s: dict) -> int:
     return 0 if ok == len(rows) else 1
 
 
-def _as_curated(manifest: Path, o: dict, rows) -> dict:
-    """`o` with each frame option not on the command line set to the value ROOT/<dataset> was curated with.
-
-    So a run that does not take (or was not given) the frame options rebuilds the same index (`curate.curated`).
-    """
-    from curate.config import DEFAULT_TRIM_S, ConfigError, check_root, default_kind
-    from curate.curated import curated_options
-
-    try:
-        root = check_root(o["root"])
-    except ConfigError as e:
-        raise _fail(str(e)) from None
-    given = o.pop("_given", None)
-    o = {**o, "root": root}
-    if given is None:  # not from the command line: every value counts as given
-        return o
-    stored = curated_options(root / manifest.stem, rows)
-    if "trim_s" in given:  # it sets the ends not given on their own
-        stored = {k: v for k, v in stored.items() if k not in ("trim_start_s", "trim_end_s")}
-    kept = {k: v for k, v in stored.items() if k in o and k not in given}
-    default = {**o, "trim_start_s": DEFAULT_TRIM_S, "trim_end_s": DEFAULT_TRIM_S, "kind": default_kind(manifest)}
-    shown = [f"{_option(k)} {v}" for k, v in kept.items() if v != default.get(k) and k != "rejects"]
-    if shown:
-        typer.echo(f"using the frame options {root / manifest.stem} was curated with: {' '.join(shown)}", err=True)
-    return {**o, **kept}
-
-
 def _config(manifest: Path, o: dict, rows=()):
     """Parse every option group into a CurateConfig (defaults for groups a command does not take).
 
-    Only parsing happens here; `CurateConfig` checks the values itself. Frame options not given take the values
-    the dataset was curated with (`_as_curated`).
+    Only parsing happens here; `CurateConfig` checks the values itself.
     """
     from curate.config import DEFAULT_TRIM_S, ConfigError, CurateConfig, default_kind, fps_text
+    from curate.curated import not_given
     from curate.intrinsics.plan import IntrinsicsParams
     from curate.shots.detect import DetectParams, Thresholds
 
     o = {**{k: v for g in (BASE, EXEC, FRAMES, SHOTS, COLMAP, FORCE) for k, (_, v) in g.items()}, **o}
-    o = _as_curated(manifest, o, rows)
+    o = not_given(o, manifest, rows, lambda note: typer.echo(note, err=True))  # options not typed: as curated
     _check_numbers(o)
     trim = o["trim_s"] if o["trim_s"] is not None else DEFAULT_TRIM_S
     start = o["trim_start_s"] if o["trim_start_s"] is not None else trim
@@ -337,9 +308,6 @@ def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
         raise _fail(str(e)) from None
     s = outcome["stats"]  # report/stats.json, written by `run` while it held the dataset's lock
     print_summary(s, cfg.dataset, console, kind=cfg.kind, split_gap=cfg.split_gap)
-    if outcome.get("index_error"):  # a full disk: one line, the previous index kept
-        typer.echo(f"error: {outcome['index_error']}", err=True)
-        raise typer.Exit(1)
     raise typer.Exit(_exit_status(rows, cfg, stages, s))
 
 
@@ -390,24 +358,14 @@ def index(manifest: Path, opts: dict) -> None:
 
 @app.command()
 def verify(data: Annotated[Path, typer.Argument(help="ROOT/<dataset>: a curated dataset")],
-           repair: Annotated[bool, Opt("--repair", help="re-extract the videos with damaged images whose source "
-                                       "still matches its checksum")] = False,
+           repair: Annotated[bool, Opt("--repair", help="re-extract damaged videos whose source is good")] = False,
            jobs: Annotated[int, Opt("--jobs", "-j", min=1, help="threads decoding images")] = 2) -> None:
-    """Decode every stored image; mark the videos whose images fail (with --repair, re-extract them).
+    """Decode every stored image; mark the videos whose images fail (exit 1; --repair re-extracts them)."""
+    from curate.verify import run
 
-    Exit 0 when every image decodes (or was repaired), 1 when damaged videos remain (marked: the index lists them
-    as not_extracted and the next frames run redoes them), 2 when DATA is not a curated dataset or is busy.
-    """
-    from curate.util import LockError
-    from curate.verify import VerifyError, verify_dataset
-
-    try:
-        report = verify_dataset(data, repair=repair, jobs=jobs)
-    except (VerifyError, LockError) as e:
-        raise _fail(str(e)) from None
-    for line in report["lines"]:
-        typer.echo(line)
-    raise typer.Exit(1 if report["left"] else 0)
+    lines, code = run(data, repair, jobs)
+    typer.echo("\n".join(lines), err=code == 2)
+    raise typer.Exit(code)
 
 
 @app.command()

@@ -35,6 +35,8 @@ class ConfigError(ValueError):
 
 def check_root(text: str | Path) -> Path:
     """``--root`` as a path; raises `ConfigError` for an empty one ('' would mean the current folder) or a NUL."""
+    if isinstance(text, Path):
+        return text
     text = str(text)
     if not text.strip():
         raise ConfigError("--root '': give a folder (use --root . for the current one)")
@@ -123,6 +125,7 @@ class CurateConfig:
 
     def __post_init__(self) -> None:
         """Check every value; the first problem raises `ConfigError`."""
+        object.__setattr__(self, "root", check_root(self.root))  # also takes text
         for option, path, lo, hi in _RANGES:
             value = self
             for part in path.split("."):
@@ -154,8 +157,6 @@ class CurateConfig:
                                                                                       value >= 0):
                 raise ConfigError(f"{option} {value}: must be a finite number of seconds >= 0")
             object.__setattr__(self, name, float(value) + 0.0)  # -0 and 0 (and 2 and 2.0) are one trim
-        if not str(self.root).strip() or "\0" in str(self.root):
-            raise ConfigError(f"--root {str(self.root)!r}: give a folder without NUL characters")
         if not SAFE_NAME.match(self.dataset):
             raise ConfigError(f"dataset name {self.dataset!r} (the manifest's file stem) is not a safe folder name "
                               "(1-64 of A-Z a-z 0-9 . _ -, not starting with '.')")

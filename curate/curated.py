@@ -16,7 +16,7 @@ value the dataset was curated with:
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from curate.frames import DONE
@@ -106,3 +106,34 @@ def curated_options(data_dir: Path, rows: Iterable = ()) -> dict:
     own = {name: {r.video_id for r in rows if getattr(r, name, None) is not None}
            for name in ("trim_start_s", "trim_end_s")}
     return {**_from_config(Path(data_dir)), **_from_markers(Path(data_dir), own)}
+
+
+def not_given(o: dict, manifest: Path, rows: Iterable = (), say: Callable[[str], None] | None = None) -> dict:
+    """The CLI options `o` with each one not typed set to the value the dataset was curated with.
+
+    Args:
+        o: the options by CLI name, with ``_given`` (the names typed on the command line; absent: all were, as
+            when a config is built from Python) and ``root``.
+        manifest: the manifest (its stem names the dataset).
+        rows: its rows (`curated_options`).
+        say: given one line naming the values taken from disk that differ from the defaults, if any.
+
+    Returns:
+        The options, without ``_given``.
+    """
+    from curate.config import DEFAULT_TRIM_S, default_kind
+
+    o = dict(o)
+    given = o.pop("_given", None)
+    if given is None:
+        return o
+    data_dir = Path(o["root"]) / Path(manifest).stem
+    stored = curated_options(data_dir, rows)
+    if "trim_s" in given:  # it sets both trims
+        stored = {k: v for k, v in stored.items() if k not in ("trim_start_s", "trim_end_s")}
+    kept = {k: v for k, v in stored.items() if k in o and k not in given}
+    defaults = {"trim_start_s": DEFAULT_TRIM_S, "trim_end_s": DEFAULT_TRIM_S, "kind": default_kind(Path(manifest))}
+    shown = [f"--{k.replace('_', '-')} {v}" for k, v in kept.items() if k != "rejects" and v != defaults.get(k, o[k])]
+    if shown and say is not None:
+        say(f"using the frame options {data_dir} was curated with: {' '.join(shown)}")
+    return {**o, **kept}

@@ -13,6 +13,7 @@ the config says ``force``: nothing curated is deleted unasked.
 
 from __future__ import annotations
 
+import os
 import shutil
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict
@@ -24,7 +25,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from curate.assemble import assemble
 from curate.assemble import write as write_index
 from curate.config import CurateConfig
-from curate.download.fetch import DownloadTask, fetch_video, invalidate, sweep_cookie_copies
+from curate.download.cookies import sweep_cookie_copies
+from curate.download.fetch import DownloadTask, fetch_video, invalidate
 from curate.download.limiter import Limits
 from curate.executor import STAGES, Executor, ExecutorError, LocalExecutor, RayOptions, StageResult, T, console
 from curate.frames import DONE, FAILED, FrameTask, extract_video, params_options, verify
@@ -312,8 +314,10 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
             write_index(cfg, *tables)  # both tables or neither
             write_report(summary, cfg.data_dir)  # still under the lock, like every other file of the dataset
         except OSError as e:  # a full disk: the previous index stays, the summary says so in one line
-            problem = (f"the index under {index_dir(cfg.root, cfg.dataset)} was not updated ({e.strerror or e}); "
+            why = os.strerror(e.errno) if e.errno else str(e)
+            problem = (f"the index under {index_dir(cfg.root, cfg.dataset)} was not updated ({why}); "
                        "the previous one is kept: free space and rerun")
+        summary["index_error"] = problem  # (printed by the summary, counted by the exit status)
         if outcome is not None:
             outcome.update(repaired=repaired, stats=summary, index_error=problem)
         return tables

@@ -114,6 +114,8 @@ def print_summary(s: dict, dataset: str, console: Console, kind: str = "slowtv",
         if len(sh.get("hints", [])) > MAX_LISTED:
             console.print(f"[yellow]hint: ... and {len(sh['hints']) - MAX_LISTED} more long shots (see the contact "
                           "sheets)")
+    if s.get("index_error"):
+        console.print(f"[red]error: {escape(s['index_error'])}", highlight=False)
     if n_disk := v["failed"].get("io_error"):
         console.print(f"[red]error: {n_disk} video{'s' if n_disk > 1 else ''} could not be written (io_error: the disk "
                       "is full or failing); nothing curated was lost: free space and rerun", highlight=False)

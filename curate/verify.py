@@ -149,3 +149,14 @@ def verify_dataset(data_dir: Path, repair: bool = False, jobs: int = 2) -> dict:
     lines += [f"{vid}: still damaged: {why}" for vid, why in left.items()]
     atomic_write_json(data_dir / "report" / "verify.json", report)
     return {**report, "lines": lines}
+
+
+def run(data_dir: Path, repair: bool = False, jobs: int = 2) -> tuple[list[str], int]:
+    """`verify_dataset` for the CLI: the lines to print and the exit status (0 good, 1 damage left, 2 refused)."""
+    from curate.util import LockError
+
+    try:
+        report = verify_dataset(data_dir, repair=repair, jobs=jobs)
+    except (VerifyError, LockError) as e:
+        return [f"error: {e}"], 2
+    return report["lines"], 1 if report["left"] else 0

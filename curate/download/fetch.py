@@ -18,19 +18,17 @@ import random
 import re
 import shutil
 import socket
-import tempfile
 import time
 import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from urllib.parse import urlparse
 
+from curate.download.cookies import private_cookies
 from curate.download.limiter import Limits, slot
 from curate.manifest import ManifestRow, link_local
 from curate.status import CORRUPT_UPSTREAM, IO_ERROR, LINK_LOCAL, LONG_BACKOFF, OK, StageResult, classify, is_permanent
-from curate.util import atomic_write_json, commit, disk_error, file_stamp, pid_alive, read_json, redact_url, sha256_file
+from curate.util import atomic_write_json, commit, disk_error, file_stamp, read_json, redact_url, sha256_file
 from curate.video import VideoError, probe
 
 # itag 136 is YouTube's 1280x720 H.264 video-only stream, the one the paper used; then any 720p H.264
@@ -171,46 +169,6 @@ def scrub_info(obj):
     if isinstance(obj, str) and "@" in obj:  # a URL, or a bare user:password@host (``webpage_url_domain``)
         return re.sub(r"^([^/@:\s]+):[^/@\s]*@(?=[^/\s]+$)", r"\1:***@", redact_url(obj))
     return obj
-
-
-COOKIE_PREFIX = "kbr-cookies-"  # + "<pid>-": the private copies in the temp folder, swept once their process died
-
-
-def sweep_cookie_copies(folder: str | None = None) -> int:
-    """Delete the private cookie copies (`private_cookies`) that killed runs left in the temp folder.
-
-    A copy whose pid is alive, or that another user owns, is left alone. Returns how many went.
-    """
-    n = 0
-    for p in Path(folder or tempfile.gettempdir()).glob(f"{COOKIE_PREFIX}*.txt"):
-        head = p.name[len(COOKIE_PREFIX):].partition("-")[0]
-        try:
-            mine = p.lstat().st_uid == os.getuid()
-        except OSError:
-            continue
-        if mine and (not head.isdigit() or int(head) != os.getpid() and not pid_alive(int(head))):
-            p.unlink(missing_ok=True)
-            n += 1
-    return n
-
-
-@contextmanager
-def private_cookies(path: str | None) -> Iterator[str | None]:
-    """A private copy (mode 0600, deleted on exit, even on failure) of the cookies file `path`, or None.
-
-    yt-dlp writes its cookie jar back to the file when a downloader closes: given the copy, the user's
-    exported browser cookies stay as they were, and concurrent workers do not race on one file.
-    """
-    if path is None:
-        yield None
-        return
-    fd, copy = tempfile.mkstemp(prefix=f"{COOKIE_PREFIX}{os.getpid()}-", suffix=".txt")  # O_EXCL, mode 0600
-    try:
-        with os.fdopen(fd, "wb") as dst, open(path, "rb") as src:
-            shutil.copyfileobj(src, dst)
-        yield copy
-    finally:
-        Path(copy).unlink(missing_ok=True)
 
 
 @functools.cache

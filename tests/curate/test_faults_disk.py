@@ -84,8 +84,9 @@ def test_a_full_disk_while_writing_the_index_leaves_the_old_pair(disk, tmp_path,
     res = curate("index", m, "--root", root, "--split-gap", "3")
     assert res.exit_code == 1, res.output
     assert "Traceback" not in res.output
-    errors = [ln for ln in res.output.splitlines() if ln.startswith("error: the index")]
-    assert len(errors) == 1 and "No space left on device" in errors[0] and "previous one is kept" in errors[0]
+    out = _flat(res.output)
+    assert out.count("error: the index under") == 1
+    assert "was not updated (No space left on device); the previous one is kept" in out
     assert {n: (index / n).read_bytes() for n in before} == before  # neither changed
     assert _temps(root) == []
 
