@@ -15,9 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from train.checks import check_shape
 from train.config import AugConfig
 from train.geometry import crop_intrinsics, scale_intrinsics
 
@@ -159,28 +157,6 @@ def plan_box(hw: tuple[int, int], plan: ARPlan, src_hw: tuple[int, int]) -> tupl
         s = min(s, H / h, W / w)
         h, w = max(1, min(H, round(h * s))), max(1, min(W, round(w * s)))
     return (H - h) / 2, (W - w) / 2, int(h), int(w)
-
-
-def crop_resize(images: torch.Tensor, K: torch.Tensor, box: tuple[float, float, int, int],
-                size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Crop ``box`` (y0, x0, h, w; integer offsets) out of every image and resize it to ``size``; K follows.
-
-    Args:
-        images: (B, N, 3, H, W).
-        K: (B, 3, 3) pixel intrinsics at (H, W).
-        box: the crop.
-        size: output (h, w).
-
-    Returns:
-        ((B, N, 3, h, w), (B, 3, 3)).
-    """
-    check_shape(images, "B N 3 H W", "images")
-    check_shape(K, f"{images.shape[0]} 3 3", "K")
-    y0, x0, h, w = (int(v) for v in box)
-    B, N = images.shape[:2]
-    crop = images[..., y0:y0 + h, x0:x0 + w].reshape(B * N, 3, h, w)
-    out = F.interpolate(crop, size=size, mode="bilinear", align_corners=False, antialias=True)
-    return out.reshape(B, N, 3, *size), box_intrinsics(K, box, size)
 
 
 def box_intrinsics(K: torch.Tensor, box: tuple[float, float, float, float], size: tuple[int, int]) -> torch.Tensor:

@@ -11,17 +11,10 @@ views; only flips and AR-Aug (geometric) touch those, and they update K.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
-from kornia.enhance import (
-    adjust_contrast_with_mean_subtraction,
-    adjust_hue,
-    adjust_saturation,
-    equalize,
-    sharpness,
-)
+from kornia.augmentation import ColorJiggle
+from kornia.enhance import adjust_contrast_with_mean_subtraction, adjust_saturation, equalize, sharpness
 
 from train.checks import check_shape
 from train.config import AugConfig
@@ -34,15 +27,24 @@ def _check_views(x: torch.Tensor) -> None:
     check_shape(x, "N 3 H W", "views")
 
 
+_JIGGLE = ColorJiggle(p=1.0)  # the authors' jitter (src/datasets/base_mde.py): kornia's ColorJiggle
+
+
 def color_jitter(x: torch.Tensor, brightness: float, contrast: float, saturation: float, hue: float,
                  order: tuple[int, ...] = (0, 1, 2, 3)) -> torch.Tensor:
-    """torchvision-style colour jitter with given factors (kornia.enhance ops).
+    """The authors' colour jitter with given factors: kornia's ``ColorJiggle`` replayed with these parameters.
+
+    ``ColorJiggle`` (slowtv_monodepth ``src/datasets/base_mde.py``) adds ``brightness - 1`` and scales the
+    contrast without subtracting the mean (kornia's ``ColorJitter`` would multiply the brightness and centre the
+    contrast, torchvision's formulas): brightness 1.2 on a pixel of 0.2 gives 0.4. The parameters are passed in
+    (``params=``), not drawn by kornia, so the loader and the device apply the same draws and torch's generator
+    is never touched.
 
     Args:
-        x: (N, 3, H, W) in [0, 1].
-        brightness: multiplicative brightness factor (1 = unchanged).
-        contrast: multiplicative contrast factor (1 = unchanged).
-        saturation: multiplicative saturation factor (1 = unchanged).
+        x: (N, 3, H, W) in [0, 1]; every view gets the same factors.
+        brightness: brightness factor (1 = unchanged; ``brightness - 1`` is added).
+        contrast: contrast factor (1 = unchanged; the image is multiplied by it).
+        saturation: saturation factor (1 = unchanged).
         hue: shift as a fraction of a turn, in [-0.5, 0.5].
         order: order of the four ops (0 brightness, 1 contrast, 2 saturation, 3 hue).
 
@@ -50,16 +52,15 @@ def color_jitter(x: torch.Tensor, brightness: float, contrast: float, saturation
         (N, 3, H, W) in [0, 1].
     """
     _check_views(x)
-    for op in order:
-        if op == 0:
-            x = (x * brightness).clamp(0, 1)
-        elif op == 1:
-            x = adjust_contrast_with_mean_subtraction(x, contrast).clamp(0, 1)
-        elif op == 2:
-            x = adjust_saturation(x, saturation).clamp(0, 1)
-        elif op == 3:
-            x = adjust_hue(x, 2 * math.pi * hue).clamp(0, 1)
-    return x
+    n = x.shape[0]
+
+    def factor(v: float) -> torch.Tensor:
+        return torch.full((n,), float(v), dtype=x.dtype)
+
+    params = {"batch_prob": torch.ones(n, dtype=torch.bool), "brightness_factor": factor(brightness),
+              "contrast_factor": factor(contrast), "saturation_factor": factor(saturation),
+              "hue_factor": factor(hue), "order": torch.tensor(order), "forward_input_shape": torch.tensor(x.shape)}
+    return _JIGGLE(x, params=params)
 
 
 def autocontrast(x: torch.Tensor) -> torch.Tensor:
@@ -145,7 +146,8 @@ def photometric_plan(cfg: AugConfig, rng: np.random.Generator, hw: tuple[int, in
                      rng.uniform(*cfg.hue), tuple(int(i) for i in rng.permutation(4))))
         log.append("jitter")
     if rng.random() < cfg.randaug:
-        ops = [RANDAUG_OPS[i] for i in rng.choice(len(RANDAUG_OPS), size=cfg.randaug_ops, replace=True)]
+        # a random subset of randaug_ops ops, each once (KBR++: "a random subset of three")
+        ops = [RANDAUG_OPS[i] for i in rng.choice(len(RANDAUG_OPS), size=cfg.randaug_ops, replace=False)]
         plan += [("randaug", op, rng.uniform(-1, 1)) for op in ops]
         log.append("randaug " + "+".join(ops))
     if rng.random() < cfg.cutout:
@@ -157,6 +159,11 @@ def photometric_plan(cfg: AugConfig, rng: np.random.Generator, hw: tuple[int, in
         plan.append(("cutout", box, fill, fill_value(fill, box, rng)))
         log.append(f"cutout {fill}")
     return plan
+
+
+def batch_fill(batch_seed: int) -> str:
+    """The CutOut fill mode of a batch, drawn from its seed: one fill each iteration (KBR++), the same on resume."""
+    return FILL_MODES[int(np.random.default_rng([int(batch_seed), 11]).integers(len(FILL_MODES)))]
 
 
 def fill_value(fill: str, box: tuple[int, int, int, int], rng: np.random.Generator) -> torch.Tensor | None:

@@ -33,9 +33,8 @@ import numpy as np
 import torch
 
 from train.config import DepthConfig, parse_config
+from train.models.encoders import IMAGENET_MEAN, IMAGENET_STD
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 DEPTH_PREFIX = "nets.depth."
 N_LEVELS = 5  # the authors' monodepth decoder: levels i = 4..0
 
@@ -254,11 +253,12 @@ def load_depth_state(net: torch.nn.Module, state: dict, path: str | Path, allow_
     net.load_state_dict(state, strict=False)
 
 
-def depth_state_for_init(path: str | Path) -> tuple[dict[str, torch.Tensor], dict, str]:
+def depth_state_for_init(path: str | Path, ck: Any = None) -> tuple[dict[str, torch.Tensor], dict, str]:
     """The depth-net weights of a checkpoint to start training from, with the net they were trained as.
 
     Args:
         path: our ``last.pt``/``best.pt`` or the authors' Lightning ``.ckpt``.
+        ck: the checkpoint already loaded from ``path`` (``load_checkpoint``), or None to load it.
 
     Returns:
         (state dict in our keys, the ``model.depth`` fields that must match: encoder and decoder, the kind:
@@ -267,7 +267,7 @@ def depth_state_for_init(path: str | Path) -> tuple[dict[str, torch.Tensor], dic
     Raises:
         ValueError: neither kind, or unreadable.
     """
-    ck = load_checkpoint(path)
+    ck = load_checkpoint(path) if ck is None else ck
     if isinstance(ck, dict) and "kbr_format" in ck:
         depth = parse_config(ck["config"], f"{path}: its config").model.depth
         return ck["model"]["depth"], {"encoder": depth.encoder, "decoder": depth.decoder}, "kbr"

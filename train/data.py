@@ -26,7 +26,7 @@ import torch
 from PIL import Image
 
 from train.araug import ARPlan, ar_plan, box_intrinsics, plan_box
-from train.augment import AugConfig, photometric, photometric_plan
+from train.augment import AugConfig, batch_fill, photometric, photometric_plan
 from train.geometry import flip_intrinsics, scale_intrinsics
 
 # KBR's support-gap ranges: handheld video U{1..5}, CribsTV U{1..3}, driving k = 1.
@@ -270,10 +270,11 @@ class SupportDataset(torch.utils.data.Dataset):
             imgs = imgs.flip(-1)
             K = flip_intrinsics(K, out_hw[1])
             augs.append("flip")
+        fill = batch_fill(index_seed(int(seed)) if batch_seed is None else batch_seed)  # CutOut's, per iteration
         if self.defer_photometric:  # the same draws; applied per batch on the device (train.augment.apply_batch)
-            views = {"aug_plan": photometric_plan(self.aug, rng, out_hw, log=augs)}
+            views = {"aug_plan": photometric_plan(self.aug, rng, out_hw, fill, log=augs)}
         else:
-            views = {"aug": photometric(imgs, self.aug, rng, log=augs)}
+            views = {"aug": photometric(imgs, self.aug, rng, fill, log=augs)}
         meta = {"video_id": str(self.cols["video_id"][row]), "frame": int(self.cols["frame"][row]),
                 "src_hw": list(self.stored_hw(row)), "box": [float(v) for v in boxes[0]],
                 "crop_hw": [int(boxes[0][2]), int(boxes[0][3])], "out_hw": list(out_hw), "ratio": plan.label,

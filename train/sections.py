@@ -252,7 +252,7 @@ class AugConfig(Section):
     saturation: tuple[float, float] = (0.8, 1.2)
     hue: tuple[float, float] = (-0.1, 0.1)
     randaug: Prob = 0.3
-    randaug_ops: NonNegInt = 3
+    randaug_ops: Annotated[int, Field(ge=0, le=7)] = 3  # of train.augment.RANDAUG_OPS' 7, each at most once
     cutout: Prob = 0.3
     cutout_frac: tuple[float, float] = (0.1, 0.5)
     araug: Prob = 0.7

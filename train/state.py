@@ -18,7 +18,7 @@ import torch
 import torch.nn as nn
 
 from train.checkpoints import load_checkpoint
-from train.config import Config, ConfigError, DataConfig, OptimConfig, TrainConfig
+from train.config import Config, ConfigError, DataConfig, OptimConfig, TrainConfig, parse_config
 from train.distributed import all_gather_object, dist_env
 from train.objective import KBRModel
 from train.schedule import lr_lambda, param_groups
@@ -148,14 +148,18 @@ def resume_run(run: Run, path: Path) -> None:
     Restores the nets, optimizer, scheduler, scaler, loop counters and this rank's RNG states.
 
     Raises:
-        ConfigError: ``path`` is not a full training state (a ``best.pt``), or the run's learning-rate schedule
-            differs from ``run``'s (another ``optim.epochs``/``total_steps``/``drop_epoch``, batch size or
-            number of processes).
+        ConfigError: ``path`` is not a full training state (a ``best.pt``), a value of ``optim`` differs from the
+            run's (:func:`optim_changes`), or the run's learning-rate schedule differs from ``run``'s (another
+            batch size or number of processes).
     """
     rank = dist_env()[0]
     ck = load_checkpoint(path)  # weights_only=True (train/checkpoints.py)
     if "optimizer" not in ck:
         raise ConfigError(f"{path}: holds weights only, not a training state to resume from")
+    changed = optim_changes(parse_config(ck["config"], f"{path}: its config"), run.cfg)
+    if changed:
+        raise ConfigError(f"{path}: resuming with another optimiser or schedule ({'; '.join(changed)}): resume with "
+                          f"the run's settings ({path.parent / 'config.yaml'}), or start over with --no-resume")
     was = ck.get("schedule")
     if was is not None and was.get("accumulate", 1) != run.optim.accumulate:
         raise ConfigError(f"{path}: the run accumulates {was.get('accumulate', 1)} batches per step but this "
@@ -172,6 +176,17 @@ def resume_run(run: Run, path: Path) -> None:
     run.scaler.load_state_dict(ck["scaler"])
     run.state = {k: ck[k] for k in run.state}
     set_rng_state(ck["rng"][rank] if rank < len(ck["rng"]) else ck["rng"][0])
+
+
+def optim_changes(was: Config, now: Config) -> list[str]:
+    """``optim.KEY: RUN's -> NOW's`` for every optimiser or schedule setting a resume would change.
+
+    A resume restores the optimizer's and scheduler's states, which carry the base learning rates and the schedule,
+    so a changed ``optim`` value would be ignored or applied half-way; it is refused instead (``train.max_steps``
+    may change: it only says where the run stops).
+    """
+    a, b = was.optim.model_dump(), now.optim.model_dump()
+    return [f"optim.{k}: {a[k]} -> {b[k]}" for k in a if a[k] != b[k]]
 
 
 def save_run(run: Run, path: Path) -> None:

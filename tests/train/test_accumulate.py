@@ -72,7 +72,7 @@ def test_fit_steps_once_per_accumulation_and_resumes_exactly(mini, tmp_path):
     torch.testing.assert_close(params(run / "last.pt"), params(tmp_path / "full" / "last.pt"))
 
     other = tiny_cfg(**{"optim.accumulate": 1, "data.n_per_epoch": "{default: 10}"})
-    with pytest.raises(ConfigError, match="accumulates 2 batches per step"):
+    with pytest.raises(ConfigError, match="another optimiser or schedule .optim.accumulate: 2 -> 1"):
         fit(other, [mini], run, device="cpu", max_steps=6, progress=False)
 
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from train.araug import AR_RATIOS, ar_label, ar_plan, box_intrinsics, crop_resize, fit_pixels, plan_box, sample_crop
+from train.araug import AR_RATIOS, ar_label, ar_plan, box_intrinsics, fit_pixels, plan_box, sample_crop
 from train.augment import FILL_MODES, RANDAUG_OPS, AugConfig, color_jitter, cutout, photometric, randaug_op
 
 KBR_AR = AugConfig(araug=1.0, araug_ref=(384, 640))  # the kbr config's AR-Aug, always cropping
@@ -85,24 +85,33 @@ def test_araug_keeps_K_consistent():
     X = torch.tensor([0.4, -0.3, 3.0], dtype=torch.float64)
     u = (K[0] @ X)[:2] / X[2]
     box, size = (40, 100, 300, 400), (256, 320)
-    _, K2 = crop_resize(torch.zeros(1, 1, 3, 384, 640, dtype=torch.float64), K, box, size)
+    K2 = box_intrinsics(K, box, size)
     u2 = (K2[0] @ X)[:2] / X[2]
     y0, x0, h, w = box
     expect = (u - torch.tensor([x0, y0]) + 0.5) * torch.tensor([size[1] / w, size[0] / h]) - 0.5
     torch.testing.assert_close(u2, expect.double())
 
 
-def test_araug_image_content_follows_K():
-    # A bright dot at the projection of X must stay at the projection of X under the new K.
+@pytest.mark.parametrize("box", [(8, 16, 48, 64), (8.5, 16.5, 47, 63)])  # a fractional box: no half-pixel slip
+def test_araug_image_content_follows_K(tmp_path, box):
+    # A bright dot at the projection of X must stay at the projection of X under the new K, through the real
+    # decode + crop + resize (train.data.load_image), for whole and fractional boxes alike.
+    from PIL import Image
+
+    from train.data import load_image
+
     K = torch.tensor([[[40.0, 0, 47.5], [0, 40.0, 31.5], [0, 0, 1]]])
     X = torch.tensor([0.325, 0.225, 2.0])  # projects onto pixel centre (54, 36)
     u = ((K[0] @ X)[:2] / X[2]).round().long()
-    img = torch.zeros(1, 1, 3, 64, 96)
-    img[..., u[1] - 2:u[1] + 3, u[0] - 2:u[0] + 3] = 1
-    out, K2 = crop_resize(img, K, (8, 16, 48, 64), (96, 128))
-    u2 = (K2[0] @ X)[:2] / X[2]
-    ys, xs = torch.nonzero(out[0, 0, 0] > 0.5, as_tuple=True)
-    assert abs(xs.float().mean() - u2[0]) < 0.3 and abs(ys.float().mean() - u2[1]) < 0.3
+    img = np.zeros((64, 96, 3), np.uint8)
+    img[u[1] - 2:u[1] + 3, u[0] - 2:u[0] + 3] = 255
+    Image.fromarray(img).save(tmp_path / "dot.png")
+    out, _ = load_image(tmp_path / "dot.png", (96, 128), box, draft=False)
+    u2 = (box_intrinsics(K, box, (96, 128))[0] @ X)[:2] / X[2]
+    w = out[0].double()
+    ys, xs = torch.meshgrid(torch.arange(96.0), torch.arange(128.0), indexing="ij")
+    centre = torch.stack([(w * xs).sum() / w.sum(), (w * ys).sum() / w.sum()])  # the dot's centre of mass
+    torch.testing.assert_close(centre, u2.double(), atol=0.05, rtol=0)
 
 
 def test_box_intrinsics_fractional_box():
@@ -168,3 +177,36 @@ def test_cutout_fills(fill):
 def test_color_jitter_neutral():
     x = torch.rand(2, 3, 8, 8)
     torch.testing.assert_close(color_jitter(x, 1.0, 1.0, 1.0, 0.0), x, atol=1e-5, rtol=0)
+
+
+def test_color_jitter_is_the_authors_colorjiggle():
+    # src/datasets/base_mde.py: kornia's ColorJiggle adds brightness - 1 and scales the contrast about 0 (not the
+    # mean); torchvision's (and kornia's ColorJitter) formulas would give 0.2 * 1.2 = 0.24 and a centred contrast.
+    x = torch.full((2, 3, 4, 4), 0.2)
+    torch.testing.assert_close(color_jitter(x, 1.2, 1.0, 1.0, 0.0), torch.full_like(x, 0.4))
+    torch.testing.assert_close(color_jitter(x, 1.0, 1.5, 1.0, 0.0), torch.full_like(x, 0.3))
+    torch.testing.assert_close(color_jitter(x, 1.2, 1.5, 1.0, 0.0, order=(1, 0, 2, 3)), torch.full_like(x, 0.5))
+    y = torch.rand(3, 3, 8, 8)
+    g = torch.get_rng_state()
+    color_jitter(y, 1.1, 0.9, 1.2, 0.05, order=(3, 2, 1, 0))
+    assert torch.equal(g, torch.get_rng_state())  # the draws are ours: kornia draws nothing
+
+
+def test_randaug_draws_a_subset_without_replacement():
+    from train.augment import photometric_plan
+
+    cfg = AugConfig(jitter=0, randaug=1.0, cutout=0, randaug_ops=3)
+    for seed in range(50):
+        ops = [op[1] for op in photometric_plan(cfg, np.random.default_rng(seed), (8, 8)) if op[0] == "randaug"]
+        assert len(ops) == 3 and len(set(ops)) == 3
+
+
+def test_cutout_fill_is_drawn_per_iteration(mini):
+    from train.data import DatasetSpec, SupportDataset
+
+    ds = SupportDataset(DatasetSpec(mini, size=(48, 64)), aug=AugConfig(jitter=0, randaug=0, cutout=1.0, araug=0))
+    for batch_seed in range(6):  # every sample of a batch has the batch's fill; batches differ
+        fills = {next(a for a in ds[(i, 100 + i, batch_seed)]["meta"]["augs"] if a.startswith("cutout"))
+                 for i in range(5)}
+        assert len(fills) == 1, fills
+    assert len({next(a for a in ds[(0, 1, b)]["meta"]["augs"] if a.startswith("cutout")) for b in range(40)}) > 2

@@ -117,8 +117,19 @@ def test_resuming_with_another_schedule_is_refused(mini, done):
     run, cfg_file = done
     r = _train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", "optim.epochs=3", *TINY)
     msg = _one_error_line(r)
-    assert "the run's LR schedule is 24 steps (drop at 16) but this config makes it 12" in msg
-    assert "--no-resume" in msg
+    assert "resuming with another optimiser or schedule (optim.epochs: 6 -> 3)" in msg and "--no-resume" in msg
+    r = _train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", "data.batch_size=1", *TINY)
+    msg = _one_error_line(r)  # the same optim section, another batch size: another schedule
+    assert "the run's LR schedule is 24 steps (drop at 16) but this config makes it 48" in msg
+
+
+@pytest.mark.parametrize("override, change", [("optim.lr=1e-3", "optim.lr: 0.0003 -> 0.001"),
+                                              ("optim.warmup_steps=5", "optim.warmup_steps: 2 -> 5")])
+def test_resuming_with_another_learning_rate_or_warm_up_is_refused(mini, done, override, change):
+    # issue 27: the base LRs come back from the checkpoint, so a changed lr was ignored without a word
+    run, cfg_file = done
+    msg = _one_error_line(_train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", override, *TINY))
+    assert f"resuming with another optimiser or schedule ({change})" in msg
 
 
 # -- item 7: best.pt holds what prediction needs ---------------------------------------------------------------

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from train.checks import check_shape
 from train.config import DepthConfig
 from train.models.dpt import DPTDecoder, ViTEncoder
-from train.models.encoders import N_SCALES, timm_encoder
+from train.models.encoders import IMAGENET_MEAN, IMAGENET_STD, N_SCALES, timm_encoder
 from train.sections import default_of
 
 
@@ -106,7 +106,8 @@ class DepthNet(nn.Module):
     Args:
         encoder: timm model name.
         decoder: ``dispnet`` or ``dpt`` (ViT/BEiT encoders).
-        pretrained: load timm's ImageNet weights (needs the hub or a local cache).
+        pretrained: where the encoder's weights come from (``train.models.weights``: false, true, a timm tag,
+            a path).
         img_size: ``dpt`` only: the size the ViT/BEiT is built for (None: timm's default, the native size of
             its weights). Inputs of any multiple of the patch size work whatever it is (see :class:`ViTEncoder`).
         min_depth: depth of disparity 1.
@@ -116,7 +117,7 @@ class DepthNet(nn.Module):
     """
 
     def __init__(self, encoder: str = "convnext_base", decoder: str = default_of(DepthConfig, "decoder"),
-                 pretrained: bool = False, img_size: tuple[int, int] | None = default_of(DepthConfig, "img_size"),
+                 pretrained: bool | str = False, img_size: tuple[int, int] | None = default_of(DepthConfig, "img_size"),
                  min_depth: float = default_of(DepthConfig, "min_depth"),
                  max_depth: float = default_of(DepthConfig, "max_depth"), hooks: tuple[int, ...] | None = None,
                  readout: str = "project"):
@@ -132,10 +133,9 @@ class DepthNet(nn.Module):
             self.decoder = DPTDecoder(self.encoder.channels)
         else:
             raise ValueError(f"decoder must be 'dispnet' or 'dpt', got {decoder!r}")
-        # ImageNet normalisation, applied inside so that callers pass images in [0, 1].
-        cfg = getattr(self.encoder, "pretrained_cfg", None) or {}
-        self.register_buffer("mean", torch.tensor(cfg.get("mean", (0.485, 0.456, 0.406))).view(1, 3, 1, 1), False)
-        self.register_buffer("std", torch.tensor(cfg.get("std", (0.229, 0.224, 0.225))).view(1, 3, 1, 1), False)
+        # ImageNet standardisation for every encoder as the authors', applied inside: callers pass [0, 1] images.
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), False)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         """(B, 3, H, W) in [0, 1] -> list of (B, 1, ceil(H / 2^s), ceil(W / 2^s)) sigmoid disparity."""

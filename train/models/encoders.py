@@ -7,6 +7,10 @@ import torch.nn as nn
 from train.config import ConfigError, ModelConfig
 
 N_SCALES = 4  # disparity outputs of every depth decoder: full, 1/2, 1/4, 1/8 resolution
+# Every net's input standardisation, whatever its encoder's own pretrained_cfg says (BEiT's is 0.5 / 0.5): the
+# authors standardise all nets with ImageNet's statistics (src/tools/ops.py, api/quickstart/run.py).
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def check_encoder(name: str, key: str = "encoder") -> None:
@@ -40,17 +44,26 @@ def check_encoders(cfg: ModelConfig) -> None:
     check_encoder(cfg.pose.encoder, "model.pose.encoder")
 
 
-def timm_encoder(name: str, pretrained: bool, in_chans: int = 3, **kwargs) -> nn.Module:
+def timm_encoder(name: str, pretrained: bool | str, in_chans: int = 3, **kwargs) -> nn.Module:
     """A timm model as a feature pyramid (``features_only=True``), its name checked first.
 
+    Args:
+        name: the timm model name.
+        pretrained: where its weights come from (``train.models.weights``: false, true, a timm tag, a path).
+        in_chans: input channels (timm adapts the first convolution of 3-channel weights).
+        **kwargs: more arguments of ``timm.create_model``.
+
     Raises:
-        ConfigError: an unknown name, or a model timm cannot build as a feature pyramid.
+        ConfigError: an unknown name or weights, or a model timm cannot build as a feature pyramid.
     """
     import timm
 
+    from train.models.weights import timm_args
+
     check_encoder(name)
+    model_name, weights = timm_args(name, pretrained)
     try:
-        return timm.create_model(name, pretrained=pretrained, features_only=True, in_chans=in_chans, **kwargs)
+        return timm.create_model(model_name, features_only=True, in_chans=in_chans, **weights, **kwargs)
     except RuntimeError as e:  # timm: "features_only not implemented for ..."
         raise ConfigError(f"encoder {name!r} cannot be built with features_only=True: {e}") from None
 

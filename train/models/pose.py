@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from train.checks import check_shape
 from train.config import ConfigError, PoseConfig
 from train.geometry import intrinsics_matrix, pose_vec_to_mat
-from train.models.encoders import timm_encoder
+from train.models.encoders import IMAGENET_MEAN, IMAGENET_STD, timm_encoder
 from train.sections import default_of
 
 
@@ -46,13 +46,14 @@ class PoseNet(nn.Module):
 
     Args:
         encoder: timm model name (the first conv takes 6 channels).
-        pretrained: timm weights (the 3-channel stem is tiled by timm).
+        pretrained: where the encoder's weights come from (``train.models.weights``); timm adapts the 3-channel
+            stem to 6 channels (``adapt_input_conv``).
         learn_K: add the focal-length (softplus) and principal-point (sigmoid) heads.
         pose_scale: multiplies the pose outputs so the initial motion is small.
         head: ``conv`` (the authors') or ``linear`` (see above).
     """
 
-    def __init__(self, encoder: str = "convnext_tiny", pretrained: bool = False,
+    def __init__(self, encoder: str = "convnext_tiny", pretrained: bool | str = False,
                  learn_K: bool = default_of(PoseConfig, "learn_K"),
                  pose_scale: float = default_of(PoseConfig, "pose_scale"), head: str = default_of(PoseConfig, "head")):
         super().__init__()
@@ -65,9 +66,8 @@ class PoseNet(nn.Module):
             self.focal = _pose_head(256, 2, head)
             self.centre = _pose_head(256, 2, head)
         self.pose_scale = pose_scale
-        cfg = getattr(self.encoder, "pretrained_cfg", None) or {}
-        mean = torch.tensor(cfg.get("mean", (0.485, 0.456, 0.406))).repeat(2).view(1, 6, 1, 1)
-        std = torch.tensor(cfg.get("std", (0.229, 0.224, 0.225))).repeat(2).view(1, 6, 1, 1)
+        mean = torch.tensor(IMAGENET_MEAN).repeat(2).view(1, 6, 1, 1)  # ImageNet's, as the authors' (see depth.py)
+        std = torch.tensor(IMAGENET_STD).repeat(2).view(1, 6, 1, 1)
         self.register_buffer("mean", mean, False)
         self.register_buffer("std", std, False)
 
