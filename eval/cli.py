@@ -156,6 +156,10 @@ def table_cmd(
     published: Annotated[list[Path] | None, typer.Option(
         "--published", help="the authors' results/<experiment> folder (e.g. results/kbr): each model in it is a "
         "row, after RESULTS_DIR's (repeatable)")] = None,
+    published_models_: Annotated[str | None, typer.Option(
+        "--published-models", help="keep these --published models: main (the rows of the authors' main table: the "
+        "six KBR models, garg, monodepth2_MS, diffnet_MS, hrdepth_MS, MiDaS, DPT_Large, DPT_BEiT_L_512, newcrfs) or "
+        "a comma list; default: all")] = None,
     ckpt: Annotated[str, typer.Option("--ckpt", help="published results of this checkpoint: auto (as the authors' "
                                       "main table: last for results/kbr models, best for the baselines, whose KITTI "
                                       "rows are stereo-scaled), last or best")] = "auto",
@@ -167,8 +171,9 @@ def table_cmd(
 ) -> None:
     """Build the KBR-style table: AbsRel and F-Score (or delta<1.25) per dataset, mean rank, improvement."""
     from eval.align import parse_align
+    from eval.published import published_models, resolve_models
     from eval.render import write_table
-    from eval.table import build_table, load_results, parse_source, published_models, resolve_datasets
+    from eval.table import build_table, load_results, parse_source, resolve_datasets
 
     error = None
     with warnings.catch_warnings(record=True) as caught:  # shown after the table is built, or before its error
@@ -176,7 +181,7 @@ def table_cmd(
         try:
             sources = list(results or [])
             for root in published or []:
-                sources += published_models(root)
+                sources += published_models(root, resolve_models(published_models_))
             if not sources:
                 raise ValueError("no results: give RESULTS_DIR or --published")
             if ckpt not in ("auto", "last", "best"):

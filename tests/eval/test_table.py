@@ -150,7 +150,7 @@ def published(tmp_path):
 def test_published_results_map_onto_our_keys(published):
     import yaml
 
-    from eval.table import published_metrics
+    from eval.published import published_metrics
 
     m = published_metrics(yaml.safe_load(SYNS_TEST_BASE_042))
     assert m["abs_rel"] == 22.50625640315394 and m["delta_1.25"] == 69.11232140787827

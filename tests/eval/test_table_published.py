@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from eval.published import published_models
 from eval.render import to_markdown, write_table
-from eval.table import build_table, load_results, published_models
+from eval.table import build_table, load_results
 from tests.eval.test_table import ABLATION, kbr_cli, write
 
 BASELINES = Path(__file__).parent / "data" / "kbr_baselines_042.json"
@@ -52,6 +53,16 @@ def test_the_authors_main_table_picks_their_checkpoints(authors, tmp_path):
     assert rows["monodepth2_MS"][2:4] == ["7.99", "49.23"]  # KITTI: the stereo-scaled file
     assert rows["base"][2:4] == ["6.84", "56.17"] and rows["base"][1] == "+0.00"
     assert "stereo alignment (the authors' table): monodepth2_MS on kitti_eigen_benchmark" in md
+    # results/benchmark holds more models than the main table's four: --published-models main keeps its rows
+    extra = authors / "benchmark" / "monodepth2_M" / "042" / "results" / "nyud_best_lsqr.yaml"
+    extra.parent.mkdir(parents=True)
+    extra.write_text("AbsRel: 30.0\n$\\delta < 1.25$: 0.5\n")
+    args = ["eval", "table", "--published", authors / "kbr", "--published", authors / "midas", "--published",
+            authors / "benchmark", "--ref", "base"]
+    code, out = kbr_cli(*args, "--out", tmp_path / "all")
+    assert code == 0 and "| monodepth2_M |" in (tmp_path / "all" / "table.md").read_text()
+    code, out = kbr_cli(*args, "--published-models", "main", "--out", tmp_path / "main")
+    assert code == 0 and rows_of((tmp_path / "main" / "table.md").read_text()) == rows
     # the improvement over base, as generate_tables.py computes it, from the same files
     records = load_results(published_models(authors / "kbr") + published_models(authors / "midas"))
     t = build_table(records, "base")
