@@ -6,7 +6,7 @@ JOBS   ?= 2
 ROOT   ?= data
 CURATE ?=
 
-.PHONY: setup demo test dataset cribstv train eval bench lint clean-demo
+.PHONY: setup demo test dataset cribstv import train eval bench lint clean-demo
 
 setup: $(VENV)/.installed
 
@@ -41,10 +41,19 @@ test: setup
 dataset: setup
 	$(BIN)/kbr curate all manifests/slowtv.csv --root $(ROOT) --jobs $(JOBS) $(CURATE)
 
-# KBR (ConvNeXt-B + DispNet, learned intrinsics) on the curated SlowTV, plus CribsTV when it is curated.
+# KBR's mixture (cfg/kbr/default.yaml): SlowTV + KITTI raw + the Mannequin Challenge, + CribsTV when curated.
 train: setup
-	$(BIN)/kbr train fit --config kbr --data $(ROOT)/slowtv \
+	$(BIN)/kbr train fit --config kbr --data $(ROOT)/slowtv --data $(ROOT)/kitti --data $(ROOT)/mannequin \
 		$(if $(wildcard $(ROOT)/cribstv/index/frames.parquet),--data $(ROOT)/cribstv) --out runs/kbr
+
+# KITTI raw (sync) and the Mannequin Challenge indexed in place, with the authors' split files.
+KITTI_RAW ?= /data/kitti_raw_sync
+KITTI_SPLITS ?= $(KITTI_RAW)/splits/eigen_benchmark
+MC ?= /data/MannequinChallenge
+MC_SPLITS ?= $(MC)/splits
+import: setup
+	$(BIN)/kbr curate import kitti $(KITTI_RAW) --splits $(KITTI_SPLITS) --root $(ROOT) --jobs $(JOBS)
+	$(BIN)/kbr curate import mannequin $(MC) --splits $(MC_SPLITS) --root $(ROOT) --jobs $(JOBS)
 
 # CribsTV from your own tour list (manifests/cribstv.csv ships the schema only, see README).
 cribstv: setup
