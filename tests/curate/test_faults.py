@@ -113,7 +113,8 @@ def test_a_killed_driver_takes_its_workers_and_keeps_the_lock_until_they_are_gon
     cmd = [sys.executable, "-m", "curate", "all", str(manifest), "--root", str(root), "--trim-s", "1", "--jobs", "2"]
     driver = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
-    while driver.poll() is None and len(list(root.rglob("*.jpg"))) < 20 and time.time() < deadline:
+    while driver.poll() is None and len(list((root / "k" / "frames").glob(".tmp-l*/*/*.jpg"))) < 20 and \
+            time.time() < deadline:
         time.sleep(0.01)
     workers = _children(driver.pid)
     assert driver.poll() is None and len(workers) == 2, "the run ended before it could be killed"

@@ -102,6 +102,7 @@ def test_a_full_disk_while_writing_the_index_leaves_the_old_pair(disk, tmp_path,
 
 
 def test_a_full_disk_while_downloading_is_an_io_error_row(disk, tmp_path, server):
+    server.httpd.handle_error = lambda *a: None  # the client hangs up mid-file: the server's trace is not ours
     m = write_manifest(tmp_path / "dl.csv", url_rows(server, {"a": "v25.mp4"}))
     root = disk / "d"
     filler = _fill(disk, 48 * 1024)  # less than the 130 kB video

@@ -144,12 +144,19 @@ def test_bad_manifest_exits_2_before_any_work(tmp_path):
     assert not (tmp_path / "d").exists()
 
 
+def _count_images(root: Path) -> int:
+    try:
+        return len(list(root.rglob("*.jpg")))
+    except FileNotFoundError:  # a video's frames were swapped in from staging while we walked
+        return 0
+
+
 def _run_killed(cmd: list[str], root: Path, kill_after_images: int) -> None:
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     deadline = time.time() + 120
     while proc.poll() is None and time.time() < deadline:
-        if len(list(root.rglob("*.jpg"))) >= kill_after_images:
+        if _count_images(root) >= kill_after_images:
             os.killpg(proc.pid, signal.SIGKILL)
             break
         time.sleep(0.02)
