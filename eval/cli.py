@@ -23,7 +23,7 @@ Size = Annotated[str | None, typer.Option("--size", help="network input HxW (def
                                           "folder the authors' quickstart rule: 640 wide, or 384 high if portrait)")]
 Protocol = Annotated[str, typer.Option("--protocol", help="kbr: the published KBR pipeline, quirks included; "
                                        "corrected: the quirks fixed (see the README's protocol table; where the "
-                                       "authors' KITTI Eigen differs from monodepth2's: docs/eval.md)")]
+                                       "authors' KITTI Eigen differs from monodepth2's: docs/evaluation.md)")]
 
 
 def _fail(msg: str) -> typer.Exit:

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from tests.helpers import make_dataset, tiny_cfg
-from train.models import build_depth_net
+from train.config import DepthConfig
+from train.models.factory import build_depth_net
 from train.monitor import CollapseMonitor, disparity_spread, validation_spread
 from train.trainer import fit
 
@@ -58,7 +59,7 @@ def test_automask_warns_when_the_masked_share_stays_high():
 
 def test_a_saturated_depth_net_has_no_spread():
     torch.manual_seed(0)
-    net = build_depth_net({"encoder": "resnet10t", "pretrained": False})
+    net = build_depth_net(DepthConfig(encoder="resnet10t"))
     images = torch.rand(4, 3, 64, 96)
     fresh = validation_spread(net, images, 0.1, 100.0)
     with torch.no_grad():  # push every output's sigmoid to 1: the collapse of issue 16 (disparity 10.0 everywhere)
