@@ -42,9 +42,10 @@ def fit(
     no_resume: Annotated[bool, Opt("--no-resume", help="start over even if OUT/last.pt exists")] = False,
     no_progress: Annotated[bool, Opt("--no-progress", help="no progress bar (or, off a terminal, no progress "
                                                            "lines)")] = False,
-    init: Annotated[Path | None, Opt("--init", help="start the depth net from this checkpoint's depth-net weights "
-                                                    "(a kbr last.pt/best.pt or the KBR authors' Lightning .ckpt); "
-                                                    "pose net and optimizer fresh; ignored when OUT resumes")] = None,
+    init: Annotated[Path | None, Opt("--init", help="start every net this checkpoint holds from it (a kbr "
+                                                    "last.pt/best.pt or the KBR authors' Lightning .ckpt: the depth "
+                                                    "net, and the pose net where present); optimizer fresh; ignored "
+                                                    "when OUT resumes")] = None,
 ) -> None:
     """Train: writes OUT/{config.yaml, log.jsonl, last.pt, best.pt}."""
     from train.config import ConfigError, load_config

@@ -33,7 +33,6 @@ import numpy as np
 import torch
 
 from train.augment import apply_batch
-from train.checkpoints import init_depth_weights
 from train.config import Config, ConfigError, save_config
 from train.data import SupportDataset
 from train.distributed import (
@@ -53,6 +52,7 @@ from train.monitor import CollapseMonitor
 from train.objective import KBRModel
 from train.runlog import RunLog
 from train.schedule import describe_schedule
+from train.start import apply_start, plan_start
 from train.state import Run, build_run, current_epoch, resume_run, save_run, save_weights
 from train.validation import to_device, validate_datasets
 
@@ -175,8 +175,8 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
         progress: show progress on rank 0: a rich bar on a terminal, else a plain line every ``train.log_every``
             steps (step, loss, samples/s, time left); the schedule is printed at the start either way.
         on_step: ``on_step(step, record)`` after every step (tests use it to simulate a kill).
-        init: start the depth net from this checkpoint's depth-net weights (ours or the KBR authors' Lightning
-            ``.ckpt``; ``train.checkpoints.init_depth_weights``); the pose net and the optimizer start fresh. A run
+        init: start the nets from this checkpoint (ours or the KBR authors' Lightning ``.ckpt``): the depth net,
+            and the pose net where it has one (``train.start``); the optimizer starts fresh. A run
             that resumes from ``out/last.pt`` ignores it.
         model_cls: the objective's module: ``KBRModel``, or a subclass that overrides ``KBRModel.nets``.
 
@@ -197,6 +197,9 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
     if max_steps is not None:
         cfg = cfg.replace("train", max_steps=int(max_steps))
     check_encoders(cfg.model)
+    last = out / "last.pt"
+    resumed = resume and last.is_file()
+    start = plan_start(cfg, out, resumed, init)  # weights found (or a one-line error) before any data is read
     dev = init_distributed(device)
     tc, dc, oc, ac = cfg.train, cfg.data, cfg.optim, cfg.aug
     seed = cfg.seed
@@ -220,20 +223,14 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
     stop = min(tc.max_steps or total, total)
     epochs = math.ceil(total / steps_per_epoch)
 
-    run = build_run(cfg, dev, total, drop_at, model_cls)
+    run = build_run(start.cfg, dev, total, drop_at, model_cls)  # nets a checkpoint fills: pretrained=False
+    run.cfg = cfg
     if is_main:  # the size of each net and its parts (train/models.py: param_counts)
         print(format_param_counts(param_counts(run.model.depth, run.model.pose)), flush=True)
-    last = out / "last.pt"
-    resumed = resume and last.is_file()
     if resumed:
         resume_run(run, last)
-    elif init is not None:
-        try:
-            kind = init_depth_weights(run.model.depth, init, cfg.model.depth)
-        except (FileNotFoundError, ValueError) as e:
-            raise ConfigError(str(e)) from None
-        if is_main:
-            print(f"init: depth net from {init} ({kind} checkpoint); pose net and optimizer fresh", flush=True)
+    else:
+        apply_start(start, run.model, init, verbose=is_main)
     summary = {"steps": run.state["step"], "epoch": current_epoch(run.state), "epochs": epochs,
                "skipped": run.state["skipped"], "loss": float("nan"), "best": run.state["best"], "resumed": resumed,
                "seconds": 0.0, "samples_per_s": 0.0, "world_size": world, "total_steps": total,
@@ -247,7 +244,8 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
                                          "data": [str(p) for p in data], "device": str(dev), "world_size": world,
                                          "total_steps": total, "drop_at": drop_at, "stop_at": stop,
                                          "steps_per_epoch": steps_per_epoch, "batches_per_epoch": batches_per_epoch,
-                                         "accumulate": accumulate, "epochs": epochs}}, out / "config.yaml")
+                                         "accumulate": accumulate, "epochs": epochs,
+                                         "weights": start.weights}}, out / "config.yaml")
     log = RunLog(out / "log.jsonl" if is_main else None, stop, run.state["step"], progress and is_main, epochs,
                  tb=out / "tb" if is_main and tc.tensorboard else None)
     t0 = time.perf_counter()

@@ -43,9 +43,9 @@ REPO = Path(__file__).resolve().parents[2]
 STEPS = 300
 # Trained AbsRel at most RATIO x the best constant depth's, and a held-out disparity spread (std / mean) of at least
 # MIN_SPREAD: a collapsed net has 0 to 0.008. Issue 16 asks for 0.7 on both scenes; `tiny` over seeds 0 / 1 / 2
-# (docs/experiments/2026-12-tiny-and-the-slow-room.md; OMP_NUM_THREADS=1): corridor 0.700 / 0.728 / 0.621, slow room 0.774 / 0.705 / 0.729. The suite
-# (seed 0) holds each scene to a bound above that spread, which a collapsed or barely trained net (0.93 to 1.0)
-# does not pass.
+# (docs/experiments/2026-12-tiny-and-the-slow-room.md; OMP_NUM_THREADS=1): corridor 0.700 / 0.728 / 0.621, slow room
+# 0.774 / 0.705 / 0.729. The suite (seed 0) holds each scene to a bound above that spread, which a collapsed or
+# barely trained net (0.93 to 1.0) does not pass.
 RATIO = {"corridor": 0.8, "slow_room": 0.85}
 MIN_SPREAD = {"corridor": 0.1, "slow_room": 0.03}
 OVERRIDES = ["data.workers=1", "train.ckpt_every=1000"]
@@ -186,13 +186,14 @@ def oracle_model(module, scene, scale: float, given: str) -> type:
 
 
 def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | None = None,
-                   steps: int = STEPS) -> dict:
+                   steps: int = STEPS, init: Path | None = None) -> dict:
     """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true, and the
     learned pose against the true one (:func:`pose_against_truth`).
 
     ``given``: ``pose`` or ``depth``, train with that part of the truth and the true K (:func:`oracle_model`).
     ``steps``: a multiple of ``tiny``'s epoch (its samples per epoch over its batch size); the schedule is
-    stretched to it, the drop at the same share of training.
+    stretched to it, the drop at the same share of training. ``init``: start both nets from this checkpoint
+    (``kbr train fit --init``, issue 26).
     """
     cfg = load_config("tiny", OVERRIDES + [f"seed={seed}"])
     optim, per_epoch = cfg.optim, cfg.data.n_per_epoch["default"] // cfg.data.batch_size
@@ -211,7 +212,8 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
     data = next(p for p in (tmp_path / "data").iterdir() if (p / "index" / "frames.parquet").exists())
     torch.manual_seed(seed)
     model_cls = oracle_model(module, scene, TRUE_POSE_SCALE[scene_name], given) if given else KBRModel
-    summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=steps, progress=False, model_cls=model_cls)
+    summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=steps, progress=False, model_cls=model_cls,
+                  init=init)
 
     index = pq.read_table(data / "index" / "frames.parquet").to_pylist()
     rows = [x for x in index if x["split"] == "val"]
@@ -233,7 +235,7 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
         verdict = demo_run(tmp_path / "demo", data, tmp_path / "run")
         verdict = {"beats_constant": verdict["beats_constant"], "trained": verdict["trained"],
                    "constant": verdict["constant"]}
-    return {"demo": verdict, "scene": scene_name, "seed": seed, "given": given, "steps": steps,
+    return {"demo": verdict, "scene": scene_name, "seed": seed, "given": given, "steps": steps, "init": str(init),
             "trained": trained, "constant": constant,
             "n_val": len(rows), "skipped": summary["skipped"], "seconds": summary["seconds"],
             "warnings": summary["warnings"],
@@ -244,14 +246,18 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
                 tmp_path / "run" / "last.pt", index, tmp_path / "data", scene, size)}
 
 
-@pytest.mark.parametrize("scene", ["corridor", "slow_room"])
-def test_tiny_learns_depth(tmp_path, scene):
-    # A fresh process, as a user's run is: state left by other tests in this process (thread pools, native
-    # libraries such as COLMAP's) must not decide whether training converges.
-    proc = subprocess.run([sys.executable, "-m", "tests.train.test_learning", str(tmp_path), scene], cwd=REPO,
+def check_in_a_process(tmp_path: Path, scene: str, *args: str) -> dict:
+    """One :func:`learning_check` in a fresh process, as a user's run is: state left by other tests in this process
+    (thread pools, native libraries such as COLMAP's) must not decide whether training converges."""
+    proc = subprocess.run([sys.executable, "-m", "tests.train.test_learning", str(tmp_path), scene, *args], cwd=REPO,
                           capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("scene", ["corridor", "slow_room"])
+def test_tiny_learns_depth(tmp_path, scene):
+    res = check_in_a_process(tmp_path, scene)
     print(f"learning check ({scene}): AbsRel (lsqr, %) trained {res['trained']:.2f} vs constant "
           f"{res['constant']:.2f} ({res['trained'] / res['constant']:.2f}x) after {STEPS} steps in "
           f"{res['seconds']:.0f} s; fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation "
@@ -264,6 +270,28 @@ def test_tiny_learns_depth(tmp_path, scene):
         assert res["demo"]["beats_constant"], res["demo"]  # `make demo` shows this model in green
 
 
+# Starting from weights (issue 26): `tiny` trained 300 steps on one scene, then fine-tuned 300 steps with `--init` on
+# the other. From scratch, the slow room reaches 0.774x the constant (seed 0, docs/experiments/
+# 2026-12-tiny-and-the-slow-room.md); issue 26 asks for at most 0.7x from weights, 0.5x as the goal.
+FINE_TUNE = ("corridor", "slow_room")  # pretrain on the first, fine-tune on the second
+FROM_SCRATCH = {"slow_room": 0.774, "corridor": 0.700}
+FINE_TUNE_RATIO = 0.85  # what the suite holds it to: the from-scratch bound (RATIO), until it is measured lower
+
+
+def test_tiny_fine_tunes_from_weights(tmp_path):
+    first, second = FINE_TUNE
+    pre = check_in_a_process(tmp_path / "pre", first)
+    res = check_in_a_process(tmp_path / "fine", second, "--init", str(tmp_path / "pre" / "run" / "last.pt"))
+    print(f"learning check from weights ({first} {STEPS} steps, then {second} {STEPS} steps with --init): AbsRel "
+          f"(lsqr, %) {res['trained']:.2f} vs constant {res['constant']:.2f} ({res['trained'] / res['constant']:.2f}x;"
+          f" from scratch {FROM_SCRATCH[second]:.2f}x, and {pre['trained'] / pre['constant']:.2f}x on the {first} "
+          f"it started from); fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation direction "
+          f"(cos) {res['pose']['cos']:.2f}; mean |yaw| learned {res['pose']['yaw']:.2f}, true "
+          f"{res['pose']['yaw_true']:.2f} degrees")
+    assert res["skipped"] == 0 and res["spread"] >= MIN_SPREAD[second], res
+    assert res["trained"] <= FINE_TUNE_RATIO * res["constant"], res
+
+
 def main(argv: list[str]) -> dict:
     """``DIR SCENE [SEED] [--given pose|depth] [--steps N]``: one check, its numbers as a dict."""
     import argparse
@@ -274,8 +302,9 @@ def main(argv: list[str]) -> dict:
     p.add_argument("seed", type=int, nargs="?", default=0)
     p.add_argument("--given", choices=ORACLES, help="train with this part of the truth and the true K")
     p.add_argument("--steps", type=int, default=STEPS, help="a multiple of tiny's epoch (default %(default)s)")
+    p.add_argument("--init", type=Path, help="start both nets from this checkpoint (kbr train fit --init)")
     a = p.parse_args(argv)
-    return learning_check(a.dir, a.scene, a.seed, a.given, a.steps)
+    return learning_check(a.dir, a.scene, a.seed, a.given, a.steps, a.init)
 
 
 if __name__ == "__main__":

@@ -25,8 +25,11 @@ aug:
   araug_skip: ref           # uncropped batches: ref (authors: 720x1280 -> 352x640) or size (data.size/sizes)
   photometric_on: auto      # jitter/RandAugment/CutOut: per batch on the GPU (auto on CUDA), or "loader" (workers)
 model:
-  depth: {encoder: convnext_base, decoder: dispnet, pretrained: true, min_depth: 0.1, max_depth: 100.0}
-  pose: {encoder: convnext_tiny, pretrained: true, learn_K: true, fwd_pose: false, pose_scale: 0.01, head: conv}
+  # The authors' ImageNet-1k weights: their timm 0.6.12 (docker/environment.yml) loads fb_in1k for convnext_base
+  # and convnext_tiny; timm 1.x's default would be fb_in22k_ft_in1k. pretrained: true, a tag, a file or a folder.
+  depth: {encoder: convnext_base, decoder: dispnet, pretrained: convnext_base.fb_in1k, min_depth: 0.1, max_depth: 100.0}
+  pose: {encoder: convnext_tiny, pretrained: convnext_tiny.fb_in1k, learn_K: true, fwd_pose: false, pose_scale: 0.01,
+         head: conv}
 loss:
   ssim_alpha: 0.85
   smooth_weight: 0.001      # halved per scale

@@ -80,7 +80,7 @@ class ViTEncoder(nn.Module):
 
     Args:
         name: timm model name (``beit_large_patch16_384``, ``vit_base_patch16_384``, ...).
-        pretrained: timm's weights.
+        pretrained: where the weights come from (``train.models.weights``).
         img_size: size the timm model is built for (its tables or position embeddings); None: timm's default
             (the authors build BEiT at its native size and interpolate from there).
         hooks: the 4 blocks to read (zero-based); None: :func:`dpt_hooks`.
@@ -88,11 +88,13 @@ class ViTEncoder(nn.Module):
         **timm_kwargs: more arguments of ``timm.create_model`` (``depth``, ``embed_dim``: small test models).
     """
 
-    def __init__(self, name: str, pretrained: bool = False, img_size: tuple[int, int] | None = None,
+    def __init__(self, name: str, pretrained: bool | str = False, img_size: tuple[int, int] | None = None,
                  hooks: tuple[int, ...] | None = None, readout: str = "project", **timm_kwargs):
         super().__init__()
         import timm
         from timm.models.beit import Beit
+
+        from train.models.weights import timm_args
 
         check_encoder(name)
         if readout not in ("project", "ignore"):
@@ -100,10 +102,11 @@ class ViTEncoder(nn.Module):
         kw = {"num_classes": 0, **timm_kwargs}
         if img_size is not None:
             kw["img_size"] = tuple(img_size)
+        model_name, weights = timm_args(name, pretrained)
         try:
-            model = timm.create_model(name, pretrained=pretrained, dynamic_img_size=True, **kw)
+            model = timm.create_model(model_name, dynamic_img_size=True, **weights, **kw)
         except TypeError:  # BEiT (and non-ViT models) take no dynamic_img_size
-            model = timm.create_model(name, pretrained=pretrained, **kw)
+            model = timm.create_model(model_name, **weights, **kw)
         self.beit = isinstance(model, Beit)
         blocks, embed = getattr(model, "blocks", None), getattr(model, "patch_embed", None)
         if blocks is None or embed is None or not hasattr(model, "forward_intermediates") or (

@@ -14,18 +14,18 @@ from train.models.pose import PoseNet
 from train.sections import default_of
 
 
-def create_depth_net(encoder: str, decoder: str = default_of(DepthConfig, "decoder"), pretrained: bool = False,
+def create_depth_net(encoder: str, decoder: str = default_of(DepthConfig, "decoder"), pretrained: bool | str = False,
                      **kwargs) -> DepthNet:
     """Factory for :class:`DepthNet` (timm-style); the configs' defaults live in ``train/configs/kbr.yaml`` only."""
     return DepthNet(encoder, decoder, pretrained, **kwargs)
 
 
-def create_pose_net(encoder: str, pretrained: bool = False, **kwargs) -> PoseNet:
+def create_pose_net(encoder: str, pretrained: bool | str = False, **kwargs) -> PoseNet:
     """Factory for :class:`PoseNet`."""
     return PoseNet(encoder, pretrained, **kwargs)
 
 
-def build_depth_net(cfg: DepthConfig, *, pretrained: bool | None = None) -> DepthNet:
+def build_depth_net(cfg: DepthConfig, *, pretrained: bool | str | None = None) -> DepthNet:
     """The depth net a config's ``model.depth`` section describes.
 
     Args:
@@ -33,13 +33,13 @@ def build_depth_net(cfg: DepthConfig, *, pretrained: bool | None = None) -> Dept
         pretrained: overrides ``cfg.pretrained`` (checkpoint loading passes False).
 
     Returns:
-        The depth net (randomly initialised, or with timm's weights when pretrained).
+        The depth net (randomly initialised, or from its weights: ``train.models.weights``).
     """
-    return create_depth_net(cfg.encoder, cfg.decoder, bool(cfg.pretrained if pretrained is None else pretrained),
+    return create_depth_net(cfg.encoder, cfg.decoder, cfg.pretrained if pretrained is None else pretrained,
                             img_size=cfg.img_size, min_depth=cfg.min_depth, max_depth=cfg.max_depth)
 
 
-def build_pose_net(cfg: PoseConfig, *, pretrained: bool | None = None) -> PoseNet:
+def build_pose_net(cfg: PoseConfig, *, pretrained: bool | str | None = None) -> PoseNet:
     """The pose net a config's ``model.pose`` section describes.
 
     Args:
@@ -49,7 +49,7 @@ def build_pose_net(cfg: PoseConfig, *, pretrained: bool | None = None) -> PoseNe
     Returns:
         The pose net.
     """
-    return create_pose_net(cfg.encoder, bool(cfg.pretrained if pretrained is None else pretrained),
+    return create_pose_net(cfg.encoder, cfg.pretrained if pretrained is None else pretrained,
                            learn_K=cfg.learn_K, pose_scale=cfg.pose_scale, head=cfg.head)
 
 
