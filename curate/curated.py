@@ -131,6 +131,8 @@ def not_given(o: dict, manifest: Path, rows: Iterable = (), say: Callable[[str],
     stored = curated_options(data_dir, rows)
     if "trim_s" in given:  # it sets both trims
         stored = {k: v for k, v in stored.items() if k not in ("trim_start_s", "trim_end_s")}
+    if "detector" in given and o["detector"] != stored.get("detector"):  # a threshold is its detector's
+        stored.pop("threshold", None)
     kept = {k: v for k, v in stored.items() if k in o and k not in given}
     defaults = {"trim_start_s": DEFAULT_TRIM_S, "trim_end_s": DEFAULT_TRIM_S, "kind": default_kind(Path(manifest))}
     shown = [f"--{k.replace('_', '-')} {v}" for k, v in kept.items() if k != "rejects" and v != defaults.get(k, o[k])]
