@@ -111,6 +111,9 @@ def curated_options(data_dir: Path, rows: Iterable = ()) -> dict:
 def not_given(o: dict, manifest: Path, rows: Iterable = (), say: Callable[[str], None] | None = None) -> dict:
     """The CLI options `o` with each one not typed set to the value the dataset was curated with.
 
+    ``--trim-s`` typed sets both trims, so neither is then taken from disk; another ``--detector`` typed takes its
+    own default threshold.
+
     Args:
         o: the options by CLI name, with ``_given`` (the names typed on the command line; absent: all were, as
             when a config is built from Python) and ``root``.
