@@ -18,7 +18,9 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 
 NOT_SCALARS = ("step", "epoch", "time_s", "hw")
 _ANCHORS = torch.tensor([  # a perceptual dark-to-bright ramp (near: bright), for disparity
@@ -47,12 +49,34 @@ def colourise(disp: torch.Tensor) -> torch.Tensor:
     return _ANCHORS[i].permute(2, 0, 1) * (1 - t) + _ANCHORS[i + 1].permute(2, 0, 1) * t
 
 
+LABEL_H = 16  # pixels of a tile's caption strip
+MIN_TILE_W = 320  # tiles are enlarged (nearest neighbour) to at least this width, so a 64x96 run stays readable
+PANEL_LABELS = ("target", "disparity (near: bright; its own 5-95 %)", "first support warped to the target",
+                "automask (white: the warp won)")
+
+
+def label_strip(text: str, width: int) -> torch.Tensor:
+    """A (3, LABEL_H, width) caption: white ``text`` on black."""
+    from PIL import Image, ImageDraw
+
+    im = Image.new("RGB", (width, LABEL_H))
+    ImageDraw.Draw(im).text((3, 2), text, fill=(255, 255, 255))
+    return torch.from_numpy(np.asarray(im).copy()).permute(2, 0, 1).float() / 255
+
+
 def panel(capture: dict) -> torch.Tensor:
-    """The 2x2 image (3, 2H, 2W) in [0, 1]: target | disparity over warped support | automask."""
-    grey = capture["automask"].float().expand(3, -1, -1)
-    top = torch.cat([capture["target"].float(), colourise(capture["disp"])], 2)
-    bottom = torch.cat([capture["warped"].float(), grey], 2)
-    return torch.cat([top, bottom], 1).clamp(0, 1)
+    """The 2x2 image in [0, 1], each tile captioned: target | disparity over warped support | automask.
+
+    Tiles are enlarged by a whole factor (nearest neighbour) to at least ``MIN_TILE_W`` wide: (3, 2 (LABEL_H + sH),
+    2 sW) for views of H x W.
+    """
+    tiles = [capture["target"].float(), colourise(capture["disp"]), capture["warped"].float(),
+             capture["automask"].float().expand(3, -1, -1)]
+    h, w = tiles[0].shape[-2:]
+    s = max(1, math.ceil(MIN_TILE_W / w))
+    big = [F.interpolate(t[None], scale_factor=s, mode="nearest")[0] if s > 1 else t for t in tiles]
+    cells = [torch.cat([label_strip(text, s * w), t], 1) for t, text in zip(big, PANEL_LABELS)]
+    return torch.cat([torch.cat(cells[:2], 2), torch.cat(cells[2:], 2)], 1).clamp(0, 1)
 
 
 def _clock(seconds: float) -> str:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.helpers import tiny_cfg
-from train.runlog import colourise, panel
+from train.runlog import LABEL_H, MIN_TILE_W, colourise, panel
 from train.trainer import fit
 
 
@@ -39,7 +39,8 @@ def test_run_writes_scalars_val_and_panels(mini, tmp_path):
     images = acc.Images("panel")
     assert [e.step for e in images] == [1, 2, 4]  # the first step, then every 2nd
     h, w = tiny_cfg().data.size
-    assert (images[0].height, images[0].width) == (2 * h, 2 * w)
+    s = -(-MIN_TILE_W // w)  # 48x64 views: enlarged 5x, captioned
+    assert (images[0].height, images[0].width) == (2 * (LABEL_H + s * h), 2 * s * w)
 
 
 def test_without_tensorboard_training_runs_and_says_so_once(mini, tmp_path, monkeypatch, capsys):
@@ -57,7 +58,11 @@ def test_panel_layout_and_colours():
     cap = {"target": torch.zeros(3, h, w), "disp": disp, "warped": torch.ones(3, h, w),
            "automask": torch.zeros(1, h, w, dtype=torch.bool)}
     p = panel(cap)
-    assert p.shape == (3, 2 * h, 2 * w) and p.min() >= 0 and p.max() <= 1
-    assert p[:, :h, :w].max() == 0 and p[:, h:, :w].min() == 1 and p[:, h:, w:].max() == 0
+    s, L = -(-MIN_TILE_W // w), LABEL_H  # 8 wide: enlarged 40x to 320, each tile under a caption
+    H, W = L + s * h, s * w
+    assert p.shape == (3, 2 * H, 2 * W) and p.min() >= 0 and p.max() <= 1
+    assert p[:, L:H, :W].max() == 0 and p[:, H + L:, :W].min() == 1 and p[:, H + L:, W:].max() == 0  # the tiles
+    assert all(p[:, y:y + L, x:x + W].max() > 0.5 for y in (0, H) for x in (0, W))  # every caption has its text
+    torch.testing.assert_close(p[:, L:H:s, W::s], colourise(disp))  # the disparity tile, enlarged by repeats
     brightness = colourise(disp).sum(0)[0]
     assert (brightness[1:] >= brightness[:-1] - 1e-6).all() and brightness[-1] > brightness[0] + 1  # near: bright
