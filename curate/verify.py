@@ -25,6 +25,7 @@ from curate.assemble import build_index
 from curate.config import ConfigError, CurateConfig
 from curate.download.fetch import verified
 from curate.frames import DAMAGED, DONE, FrameParams, FrameTask, extract_video
+from curate.index import index_problem
 from curate.manifest import ManifestRow
 from curate.shots.detect import DetectParams, Thresholds
 from curate.status import OK
@@ -137,7 +138,8 @@ def verify_dataset(data_dir: Path, repair: bool = False, jobs: int = 2) -> dict:
                 repaired.append(vid)
             else:
                 left[vid] = why
-        if bad or repaired:
+        unpaired = index_problem(cfg.root, cfg.dataset)  # tables of two builds (a kill between the renames)
+        if bad or repaired or unpaired:
             build_index(_rows(data_dir), cfg)
     report = {"images": frames.num_rows, "seconds": round(seconds, 3), "repaired": repaired, "left": left,
               "bad": {vid: {"images": len(im), "first": min(im), "why": im[min(im)]} for vid, im in bad.items()}}
@@ -147,6 +149,7 @@ def verify_dataset(data_dir: Path, repair: bool = False, jobs: int = 2) -> dict:
     lines += [f"{vid}: {b['images']} images fail (first: {b['first']} {b['why']})" for vid, b in report["bad"].items()]
     lines += [f"{vid}: repaired (re-extracted from its source)" for vid in repaired]
     lines += [f"{vid}: still damaged: {why}" for vid, why in left.items()]
+    lines += [f"{unpaired.split(': run ')[0]}: rebuilt"] if unpaired else []
     atomic_write_json(data_dir / "report" / "verify.json", report)
     return {**report, "lines": lines}
 

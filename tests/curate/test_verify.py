@@ -72,3 +72,21 @@ def test_verify_refuses_a_folder_that_is_not_a_dataset(tmp_path):
     assert res.exit_code == 2
     assert res.output.strip() == (f"error: {tmp_path}: no index/frames.parquet (pass ROOT/<dataset> of a curated "
                                   "dataset)")
+
+
+def test_verify_rebuilds_index_tables_of_two_builds(tmp_path, videos):
+    import pyarrow.parquet as pq
+
+    from curate.index import index_problem
+
+    m = write_manifest(tmp_path / "two.csv", [{"video_id": "a", "path": str(videos["v25"].path), "category": "n"}])
+    root = tmp_path / "d"
+    assert curate("all", m, "--root", root, *FAST).exit_code == 0
+    index = root / "two" / "index"
+    old = pq.read_table(index / "videos.parquet")
+    assert curate("index", m, "--root", root, "--split-gap", "3").exit_code == 0
+    pq.write_table(old, index / "videos.parquet")  # as if killed between the renames of one build
+    assert "different index builds" in index_problem(root, "two")
+    res = curate("verify", root / "two")
+    assert res.exit_code == 0 and "come from different index builds" in res.output and "): rebuilt" in res.output
+    assert index_problem(root, "two") is None
