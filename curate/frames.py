@@ -254,7 +254,9 @@ def extract_video(task: FrameTask) -> StageResult:
             result.update(status="no_shots", error="no shot passed the filters")
         elif not rows:
             result.update(status="too_short", error="no frame left after trimming "
-                          f"{task.params.trim_start_s} s + {task.params.trim_end_s} s")
+                          f"{task.params.trim_start_s} s + {task.params.trim_end_s} s"
+                          + ("; try --trim-s 0"  # a short clip under SlowTV's 300 s trims
+                             if float(task.params.trim_start_s) + float(task.params.trim_end_s) > 0 else ""))
     except VideoError as e:
         result.update(status="corrupt", error=str(e))
         rows = []

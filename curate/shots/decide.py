@@ -51,13 +51,18 @@ def read_rejects(path: Path) -> dict[tuple[str, int], str]:
 
 def decide(video_id: str, shots: list[dict], thresholds: Thresholds,
            rejects: dict[tuple[str, int], str]) -> list[dict]:
-    """Each detected shot with ``keep`` and ``reject_reason`` (automatic first, then ``manual``)."""
+    """Each detected shot with ``keep`` and ``reject_reason`` (automatic first, then ``manual``).
+
+    A shot rejected as ``static`` loses its missed-cut hint: a camera that does not move has no cut worth
+    finding, and "try --detector content" would send the user after one.
+    """
     out = []
     for shot in shots:
         reason = verdict(shot, thresholds)
         if reason is None and (video_id, shot["scene"]) in rejects:
             reason = "manual"
-        out.append({**shot, "keep": reason is None, "reject_reason": reason,
+        hint = {"hint": None, "try_threshold": None} if reason == "static" and shot.get("hint") else {}
+        out.append({**shot, **hint, "keep": reason is None, "reject_reason": reason,
                     "note": rejects.get((video_id, shot["scene"]))})
     return out
 

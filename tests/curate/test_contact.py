@@ -154,3 +154,19 @@ def test_missed_cut_hint_rule():
     text, threshold = missed_cut_hints(shots_of([3, 3, 10], None))[2]
     assert threshold is None and text.endswith("no score peak inside it; try --detector content")
     assert missed_cut_hints([]) == []
+
+
+def test_a_static_shot_gets_no_missed_cut_hint():
+    # issue 31: a long shot rejected as static was told to "try --detector content"
+    from curate.shots.decide import decide
+    from curate.shots.detect import Thresholds
+
+    shots = [{"scene": i, "start_s": 2.0 * i, "end_s": 2.0 * i + 2, "motion_px": 2.0, "zoom_ratio": 0.0,
+              "zoom_r2": 0.0, "sharpness": [100.0] * 4, "peak_s": None, "peak_score": None} for i in range(4)]
+    shots.append({**shots[0], "scene": 4, "start_s": 8.0, "end_s": 40.0})  # 16x the median: a hint
+    long = [{**s, "motion_px": m} for s, m in zip([shots[-1]] * 2, (2.0, 0.0))]  # moving, then static
+    for s in long:
+        s["hint"], s["try_threshold"] = missed_cut_hints([*shots[:4], s])[-1]
+    moving, static = (decide("v", [*shots[:4], s], Thresholds(), {})[-1] for s in long)
+    assert moving["reject_reason"] is None and "--detector content" in moving["hint"]
+    assert static["reject_reason"] == "static" and static["hint"] is None and static["try_threshold"] is None

@@ -132,6 +132,7 @@ def test_too_short_video(tmp_path, videos):
     assert curate("all", manifest, "--root", tmp_path / "d").exit_code == 1  # 40 s < 300 s + 300 s
     vt, _ = tables(tmp_path / "d", "s")
     assert vt.column("status").to_pylist() == ["too_short"]
+    assert "; try --trim-s 0" in vt.column("error")[0].as_py()  # issue 31: the way out
 
 
 def test_bad_manifest_exits_2_before_any_work(tmp_path):
