@@ -98,15 +98,16 @@ class RunLog:
         progress: show progress (a bar on a terminal, plain lines otherwise).
         epochs: epochs of the schedule (the bar shows ``epoch e/epochs``).
         tb: the TensorBoard folder (``RUN/tb``), or None for no TensorBoard.
+        terminal: whether stdout is a terminal (None: ask it).
     """
 
     def __init__(self, path: Path | None, total: int, done: int, progress: bool, epochs: int = 0,
-                 tb: Path | None = None):
+                 tb: Path | None = None, terminal: bool | None = None):
         self.epochs, self.total, self.done = epochs, total, done
         self.file = open(path, "a") if path is not None else None
         self.tb = tensorboard_writer(tb) if tb is not None else None
         self.bar = self.task = None
-        self.lines = progress and not sys.stdout.isatty()
+        self.lines = progress and not (sys.stdout.isatty() if terminal is None else terminal)
         self.t0 = time.monotonic()
         if progress and not self.lines:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn

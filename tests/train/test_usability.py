@@ -159,11 +159,14 @@ def test_epochs_count_the_same_in_log_bar_and_summary(mini, done, tmp_path):
     recs = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert {r["epoch"] for r in recs} == {1}  # steps 1-4 are epoch 1 of 6, and so is its validation
     assert any("val_loss" in r for r in recs)
-    log = RunLog(None, total=24, done=4, progress=True, epochs=6)
+    log = RunLog(None, total=24, done=4, progress=True, epochs=6, terminal=True)
     log.step({"step": 5, "epoch": 2, "loss": 0.1, "samples_per_s": 1.0}, every=10)
     info = log.bar.tasks[0].fields["info"]
     log.close()
     assert info.startswith("epoch 2/6 ")
+    lines = RunLog(None, total=24, done=4, progress=True, epochs=6, terminal=False)  # a log file, SLURM: lines
+    assert lines.bar is None and lines.progress_line({"step": 5, "epoch": 2, "loss": 0.1, "samples_per_s": 1.0}) \
+        .startswith("step 5/24 (epoch 2/6): loss 0.1000, 1.0 samples/s, ")
     r = _train_cli("--config", "tiny", "--data", mini, "--out", tmp_path / "c", "--max-steps", "1", *TINY,
                    "--set", "data.workers=0", "--set", "data.size=[48, 64]", "--set", "data.batch_size=2")
     assert r.exit_code == 0, r.output
