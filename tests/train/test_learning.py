@@ -272,10 +272,14 @@ def test_tiny_learns_depth(tmp_path, scene):
 
 # Starting from weights (issue 26): `tiny` trained 300 steps on one scene, then fine-tuned 300 steps with `--init` on
 # the other. From scratch, the slow room reaches 0.774x the constant (seed 0, docs/experiments/
-# 2026-12-tiny-and-the-slow-room.md); issue 26 asks for at most 0.7x from weights, 0.5x as the goal.
+# 2026-12-tiny-and-the-slow-room.md); issue 26 asks for at most 0.7x from weights, 0.5x as the goal. Measured once
+# (seed 0, 2026-12-19, 2 shared cores): corridor 0.70x, then the slow room 0.81x with a disparity spread of 0.026 and
+# fx/W 0.239 against 0.75: the target is not met, and the pose net does not carry the corridor's motion over. The
+# suite holds the check to bounds above that (a guard against a broken --init, not the issue's target).
 FINE_TUNE = ("corridor", "slow_room")  # pretrain on the first, fine-tune on the second
 FROM_SCRATCH = {"slow_room": 0.774, "corridor": 0.700}
-FINE_TUNE_RATIO = 0.85  # what the suite holds it to: the from-scratch bound (RATIO), until it is measured lower
+FINE_TUNE_RATIO = 0.85  # the from-scratch bound (RATIO)
+FINE_TUNE_SPREAD = 0.02  # a collapsed net has 0 to 0.008
 
 
 def test_tiny_fine_tunes_from_weights(tmp_path):
@@ -288,7 +292,7 @@ def test_tiny_fine_tunes_from_weights(tmp_path):
           f"it started from); fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation direction "
           f"(cos) {res['pose']['cos']:.2f}; mean |yaw| learned {res['pose']['yaw']:.2f}, true "
           f"{res['pose']['yaw_true']:.2f} degrees")
-    assert res["skipped"] == 0 and res["spread"] >= MIN_SPREAD[second], res
+    assert res["skipped"] == 0 and res["spread"] >= FINE_TUNE_SPREAD, res
     assert res["trained"] <= FINE_TUNE_RATIO * res["constant"], res
 
 
