@@ -55,9 +55,9 @@ def color_jitter(x: torch.Tensor, brightness: float, contrast: float, saturation
     n = x.shape[0]
 
     def factor(v: float) -> torch.Tensor:
-        return torch.full((n,), float(v), dtype=x.dtype)
+        return torch.full((n,), float(v), dtype=x.dtype, device=x.device)  # on the views' device (CUDA batches)
 
-    params = {"batch_prob": torch.ones(n, dtype=torch.bool), "brightness_factor": factor(brightness),
+    params = {"batch_prob": torch.ones(n, dtype=torch.bool, device=x.device), "brightness_factor": factor(brightness),
               "contrast_factor": factor(contrast), "saturation_factor": factor(saturation),
               "hue_factor": factor(hue), "order": torch.tensor(order), "forward_input_shape": torch.tensor(x.shape)}
     return _JIGGLE(x, params=params)
