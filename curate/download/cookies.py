@@ -22,7 +22,9 @@ COOKIE_PREFIX = "kbr-cookies-"  # + "<pid>-": the private copies in the temp fol
 def sweep_cookie_copies(folder: str | None = None) -> int:
     """Delete the private cookie copies (`private_cookies`) that killed runs left in the temp folder.
 
-    A copy whose pid is alive, or that another user owns, is left alone. Returns how many went.
+    Only names of our own form (``kbr-cookies-<pid>-<random>.txt``, what :func:`private_cookies` makes) are
+    candidates; a copy whose pid is alive, or that another user owns, is left alone, and so is any other file that
+    merely starts with the prefix (it could be the user's). Returns how many went.
     """
     n = 0
     for p in Path(folder or tempfile.gettempdir()).glob(f"{COOKIE_PREFIX}*.txt"):
@@ -31,7 +33,7 @@ def sweep_cookie_copies(folder: str | None = None) -> int:
             mine = p.lstat().st_uid == os.getuid()
         except OSError:
             continue
-        if mine and (not head.isdigit() or int(head) != os.getpid() and not pid_alive(int(head))):
+        if mine and head.isdigit() and int(head) != os.getpid() and not pid_alive(int(head)):
             p.unlink(missing_ok=True)
             n += 1
     return n

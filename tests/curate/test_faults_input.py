@@ -111,3 +111,16 @@ def test_the_cookie_copy_of_a_killed_run_is_swept_by_the_next(tmp_path, videos):
         live.wait()
         theirs.unlink(missing_ok=True)
     assert os.path.exists(cookies)
+
+
+def test_the_cookie_sweep_leaves_a_file_that_only_shares_the_prefix(tmp_path):
+    # house rule: nothing is deleted that the user did not ask to delete; only our own copies' names are swept
+    from curate.download.cookies import sweep_cookie_copies
+
+    mine = tmp_path / "kbr-cookies-mine.txt"  # the user's, say
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    ours = tmp_path / f"kbr-cookies-{dead.stdout.strip()}-abc.txt"  # a killed run's copy
+    for p in (mine, ours):
+        p.write_text("x")
+    assert sweep_cookie_copies(str(tmp_path)) == 1
+    assert mine.exists() and not ours.exists()
