@@ -25,6 +25,7 @@ import pyarrow.parquet as pq
 import torch
 from PIL import Image
 
+from curate.index import index_problem
 from train.araug import ARPlan, ar_plan, box_intrinsics, plan_box
 from train.augment import AugConfig, batch_fill, photometric, photometric_plan
 from train.geometry import flip_intrinsics, scale_intrinsics
@@ -166,6 +167,9 @@ class SupportDataset(torch.utils.data.Dataset):
         index = Path(spec.path) / "index" / "frames.parquet"
         if not index.is_file():
             raise DataError(f"{index}: no frames index (run `kbr curate all` first)")
+        unpaired = index_problem(Path(spec.path).parent, Path(spec.path).name)  # a kill between a build's renames
+        if unpaired:
+            raise DataError(unpaired)
         t = pq.read_table(index, columns=list(COLUMNS))
         cols = {c: t.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS}
         group = np.unique(np.char.add(cols["video_id"].astype(str), np.char.add("/", cols["segment"].astype(str))),

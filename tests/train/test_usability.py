@@ -63,6 +63,22 @@ def test_train_frames_without_supports_keep_the_support_message(tmp_path):
     assert "no train frame has both its ±1 support frames" in msg
 
 
+def test_index_tables_of_two_builds_are_refused(tmp_path):
+    import pyarrow.parquet as pq
+
+    from curate.index import GENERATION
+
+    data = make_dataset(tmp_path, "pair", videos=1, segments=1)
+    frames = pq.read_table(data / "index" / "frames.parquet")
+    for name, build in (("frames", b"build-2"), ("videos", b"build-1")):  # killed between one build's renames
+        pq.write_table(frames.replace_schema_metadata({GENERATION: build}), data / "index" / f"{name}.parquet")
+    msg = _one_error_line(_train_cli("--config", "tiny", "--data", data, "--out", tmp_path / "r", *TINY))
+    assert msg == (f"error: {data / 'index'}: videos.parquet, frames.parquet come from different index builds (a run "
+                   "was killed while renaming them): run `kbr curate index` to rebuild them")
+    pq.write_table(frames.replace_schema_metadata({GENERATION: b"build-1"}), data / "index" / "frames.parquet")
+    assert fit(tiny_cfg(), [data], tmp_path / "ok", device="cpu", max_steps=1, progress=False)["steps"] == 1
+
+
 # -- item 5: overrides checked against the typed sections -------------------------------------------------------
 
 
