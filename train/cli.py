@@ -46,6 +46,8 @@ def fit(
                                                     "last.pt/best.pt or the KBR authors' Lightning .ckpt: the depth "
                                                     "net, and the pose net where present); optimizer fresh; ignored "
                                                     "when OUT resumes")] = None,
+    init_nets: Annotated[str, Opt("--init-nets", help="the nets --init fills: depth, pose or depth,pose (the "
+                                                      "others start from model.*.pretrained)")] = "depth,pose",
 ) -> None:
     """Train: writes OUT/{config.yaml, log.jsonl, last.pt, best.pt}."""
     from train.config import ConfigError, load_config
@@ -75,7 +77,8 @@ def fit(
 
     try:
         summary = run_fit(cfg, data, out, device=device, max_steps=max_steps, resume=not no_resume,
-                          progress=not no_progress, init=init)
+                          progress=not no_progress, init=init,
+                          init_nets=tuple(x.strip() for x in init_nets.split(",") if x.strip()))
     except (ConfigError, DataError) as e:
         raise _fail(str(e)) from None
     finally:

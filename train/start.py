@@ -28,6 +28,7 @@ from train.checkpoints import depth_state_for_init, load_checkpoint, load_depth_
 from train.config import Config, ConfigError
 from train.models.weights import arch, resolve, sha256
 
+NETS = ("depth", "pose")  # what --init can fill (--init-nets picks)
 POSE_PREFIX = "nets.pose."
 HEADS = {"pose": "pose", "focal": "focal", "offset": "centre"}  # the authors' decoders -> our heads
 LAYERS = {"0.0": "0", "1.0": "2", "2": "4"}  # their block (conv + ReLU), block, conv -> our Sequential's convs
@@ -94,12 +95,13 @@ def _pose_of(ck: dict, kind: str) -> tuple[dict | None, dict]:
     return state, {"encoder": arch(str(pose.get("enc_name", "?"))), "head": "conv"}
 
 
-def init_states(path: Path, cfg: Config) -> tuple[dict[str, dict], str, dict[str, str]]:
+def init_states(path: Path, cfg: Config, nets: tuple[str, ...] = NETS) -> tuple[dict[str, dict], str, dict[str, str]]:
     """The nets an ``--init`` checkpoint holds, in our keys, checked against the run's ``model`` section.
 
     Args:
         path: our ``last.pt``/``best.pt`` or the authors' Lightning ``.ckpt``.
         cfg: the run's config.
+        nets: the nets to take from it (``--init-nets``); the others start fresh.
 
     Returns:
         (per net its weights, the checkpoint's kind: ``kbr`` or ``lightning``, per net why it starts fresh).
@@ -114,11 +116,13 @@ def init_states(path: Path, cfg: Config) -> tuple[dict[str, dict], str, dict[str
         raise ConfigError(f"--init {e}") from None
     dc, pc = cfg.model.depth, cfg.model.pose
     want = {"encoder": dc.encoder, "decoder": dc.decoder}
-    if want != arch_depth:
+    if "depth" in nets and want != arch_depth:
         raise ConfigError(f"--init {path}: its depth net is {arch_depth['encoder']} + {arch_depth['decoder']}, the "
                           f"config's model.depth is {want['encoder']} + {want['decoder']} "
                           f"(set model.depth.encoder/decoder)")
-    states, notes = {"depth": depth}, {}
+    states, notes = ({"depth": depth} if "depth" in nets else {}), {}
+    if "pose" not in nets:
+        return states, kind, {"pose": "not in --init-nets"}
     try:
         pose, arch_pose = _pose_of(ck, kind)
     except ValueError as e:
@@ -131,6 +135,8 @@ def init_states(path: Path, cfg: Config) -> tuple[dict[str, dict], str, dict[str
                          f"{ours['encoder']} with {ours['head']} heads")
     else:
         states["pose"] = pose
+    if "depth" not in nets:
+        notes["depth"] = "not in --init-nets"
     return states, kind, notes
 
 
@@ -150,7 +156,8 @@ def _previous_weights(path: Path) -> dict | None:
         return None
 
 
-def plan_start(cfg: Config, out: Path, resumed: bool, init: str | Path | None) -> Start:
+def plan_start(cfg: Config, out: Path, resumed: bool, init: str | Path | None,
+               init_nets: tuple[str, ...] = NETS) -> Start:
     """Decide how the nets start, before any data is read.
 
     Args:
@@ -158,6 +165,8 @@ def plan_start(cfg: Config, out: Path, resumed: bool, init: str | Path | None) -
         out: the run directory.
         resumed: the run resumes from ``out/last.pt`` (``init`` is then ignored).
         init: ``--init`` checkpoint, or None.
+        init_nets: the nets ``init`` fills (``--init-nets``: ``depth``, ``pose`` or both); the others start from
+            their ``model.*.pretrained`` weights.
 
     Returns:
         The :class:`Start`: build the nets from ``Start.cfg``, then :func:`apply_start`.
@@ -170,9 +179,12 @@ def plan_start(cfg: Config, out: Path, resumed: bool, init: str | Path | None) -
     if resumed:
         weights = _previous_weights(out / "config.yaml") or {"resumed": str(out / "last.pt")}
         return Start(_without_weights(cfg, ("depth", "pose")), weights)
+    bad = [n for n in init_nets if n not in NETS]
+    if bad or not init_nets:
+        raise ConfigError(f"--init-nets {','.join(init_nets)}: choose depth, pose or depth,pose")
     states, kind, notes, weights = {}, None, {}, {}
     if init is not None:
-        states, kind, notes = init_states(Path(init), cfg)
+        states, kind, notes = init_states(Path(init), cfg, tuple(init_nets))
         digest = sha256(Path(init))
         weights = {net: {"init": str(init), "kind": kind, "sha256": digest} for net in states}
     for net in ("depth", "pose"):
@@ -226,19 +238,21 @@ def apply_start(start: Start, model: torch.nn.Module, init: str | Path | None, v
     """
     if not start.init:
         return []
+    loaded, fresh = [], []
     try:
-        load_depth_state(model.depth, start.init["depth"], init, allow_missing_heads=start.kind == "lightning")
-        loaded = ["depth net"]
-        fresh = []
+        if "depth" in start.init:
+            load_depth_state(model.depth, start.init["depth"], init, allow_missing_heads=start.kind == "lightning")
+            loaded.append("depth net")
         if "pose" in start.init:
             parts = load_pose_state(model.pose, start.init["pose"], init)
             loaded.append(f"pose net ({', '.join(parts)})")
             fresh += [PARTS[p] for p in ("focal", "centre") if hasattr(model.pose, p) and PARTS[p] not in parts]
     except ValueError as e:
         raise ConfigError(f"--init {e}") from None
-    if "pose" in start.notes:
-        src = start.weights.get("pose", {})
-        fresh.insert(0, f"pose net ({start.notes['pose']}; from model.pose.pretrained={src.get('pretrained')})")
+    for net in reversed(NETS):
+        if net in start.notes:
+            src = start.weights.get(net, {})
+            fresh.insert(0, f"{net} net ({start.notes[net]}; from model.{net}.pretrained={src.get('pretrained')})")
     what = "the KBR authors' Lightning checkpoint" if start.kind == "lightning" else "a kbr checkpoint"
     lines = [f"init: from {init} ({what}): {'; '.join(loaded)}",
              f"init: fresh: {', '.join(fresh + ['optimizer', 'LR schedule', 'step count'])}"]

@@ -161,7 +161,8 @@ def end_epoch(run: Run, val_sets: list[SupportDataset], epoch_losses: list[float
 # ----------------------------------------------------------------------------------------------- fit
 def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = "auto", max_steps: int | None = None,
         resume: bool = True, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
-        init: str | Path | None = None, model_cls: type[KBRModel] = KBRModel) -> dict:
+        init: str | Path | None = None, model_cls: type[KBRModel] = KBRModel,
+        init_nets: tuple[str, ...] = ("depth", "pose")) -> dict:
     """Train from a resolved config.
 
     Args:
@@ -179,6 +180,7 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
             and the pose net where it has one (``train.start``); the optimizer starts fresh. A run
             that resumes from ``out/last.pt`` ignores it.
         model_cls: the objective's module: ``KBRModel``, or a subclass that overrides ``KBRModel.nets``.
+        init_nets: the nets ``init`` fills (``depth``, ``pose``); the others start from their configured weights.
 
     Returns:
         Summary: steps, epoch (1-based, of the last step) and epochs (of the schedule), skipped steps, last and
@@ -199,7 +201,8 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
     check_encoders(cfg.model)
     last = out / "last.pt"
     resumed = resume and last.is_file()
-    start = plan_start(cfg, out, resumed, init)  # weights found (or a one-line error) before any data is read
+    # weights found (or a one-line error) before any data is read
+    start = plan_start(cfg, out, resumed, init, tuple(init_nets))
     dev = init_distributed(device)
     tc, dc, oc, ac = cfg.train, cfg.data, cfg.optim, cfg.aug
     seed = cfg.seed

@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
@@ -76,12 +77,13 @@ def trained_pose_net(ckpt: Path) -> torch.nn.Module:
 
 
 @torch.no_grad()
-def learned_focal(ckpt: Path, paths: list[Path], size: tuple[int, int]) -> float:
-    """The pose net's mean fx / W over consecutive val pairs shown at the network size (no augmentation)."""
+def learned_focal(ckpt: Path, paths: list[Path], size: tuple[int, int]) -> float | None:
+    """The pose net's mean fx / W over consecutive val pairs shown at the network size (no augmentation); None
+    where it learns no K."""
     net = trained_pose_net(ckpt)
     imgs = torch.stack([load_image(p, size)[0] for p in paths])
     _, K = net(imgs[:-1], imgs[1:])
-    return float(K[:, 0, 0].mean() / size[1])
+    return None if K is None else float(K[:, 0, 0].mean() / size[1])
 
 
 def true_motion(scene, a: int, b: int) -> np.ndarray:
@@ -186,30 +188,34 @@ def oracle_model(module, scene, scale: float, given: str) -> type:
 
 
 def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | None = None,
-                   steps: int = STEPS, init: Path | None = None) -> dict:
+                   steps: int = STEPS, init: Path | None = None, sets: tuple[str, ...] = (),
+                   true_K: bool = False) -> dict:
     """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true, and the
     learned pose against the true one (:func:`pose_against_truth`).
 
     ``given``: ``pose`` or ``depth``, train with that part of the truth and the true K (:func:`oracle_model`).
     ``steps``: a multiple of ``tiny``'s epoch (its samples per epoch over its batch size); the schedule is
     stretched to it, the drop at the same share of training. ``init``: start both nets from this checkpoint
-    (``kbr train fit --init``, issue 26).
+    (``kbr train fit --init``, issue 26). ``sets``: more ``KEY=VALUE`` overrides (``--set``), after the check's own.
+    ``true_K``: write the scene's K into the index (as ``--colmap`` would) and train with ``model.pose.learn_K=false``.
     """
-    cfg = load_config("tiny", OVERRIDES + [f"seed={seed}"])
+    over = OVERRIDES + [f"seed={seed}", *sets] + (["model.pose.learn_K=false"] if true_K else [])
+    cfg = load_config("tiny", over)
     optim, per_epoch = cfg.optim, cfg.data.n_per_epoch["default"] // cfg.data.batch_size
     if steps % per_epoch:
         raise ValueError(f"steps must be a multiple of {per_epoch} (tiny's epoch), got {steps}")
     if steps != optim.epochs * per_epoch:
         epochs = steps // per_epoch
-        cfg = load_config("tiny", OVERRIDES + [f"optim.epochs={epochs}",
-                                               f"optim.drop_epoch={optim.drop_epoch * epochs / optim.epochs}",
-                                               f"seed={seed}"])
+        cfg = load_config("tiny", over + [f"optim.epochs={epochs}",
+                                          f"optim.drop_epoch={optim.drop_epoch * epochs / optim.epochs}"])
     module, n_frames = SCENES[scene_name]
     manifest, scene = module.write_fixture(tmp_path / "videos", n_frames=n_frames)
     r = CliRunner().invoke(curate_app, ["all", str(manifest), "--root", str(tmp_path / "data"), "--trim-s", "0",
                                         "--keep", "50", "--every", "50", "--split-gap", "5"])
     assert r.exit_code == 0, r.output
     data = next(p for p in (tmp_path / "data").iterdir() if (p / "index" / "frames.parquet").exists())
+    if true_K:
+        write_K(data / "index" / "frames.parquet", scene)
     torch.manual_seed(seed)
     model_cls = oracle_model(module, scene, TRUE_POSE_SCALE[scene_name], given) if given else KBRModel
     summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=steps, progress=False, model_cls=model_cls,
@@ -246,6 +252,18 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
                 tmp_path / "run" / "last.pt", index, tmp_path / "data", scene, size)}
 
 
+def write_K(index: Path, scene) -> None:
+    """Write the scene's K, scaled to each stored frame's size, into a frames index (keeping its build id)."""
+    t = pq.read_table(index)
+    w, h = (t.column(c).to_numpy().astype(np.float64) for c in ("width", "height"))
+    sx, sy = w / scene.size[0], h / scene.size[1]
+    K = scene.K
+    for name, value in (("fx", K[0, 0] * sx), ("fy", K[1, 1] * sy), ("cx", K[0, 2] * sx), ("cy", K[1, 2] * sy)):
+        i = t.schema.get_field_index(name)
+        t = t.set_column(i, t.schema.field(i), pa.array(value, type=t.schema.field(i).type))
+    pq.write_table(t, index)
+
+
 def check_in_a_process(tmp_path: Path, scene: str, *args: str) -> dict:
     """One :func:`learning_check` in a fresh process, as a user's run is: state left by other tests in this process
     (thread pools, native libraries such as COLMAP's) must not decide whether training converges."""
@@ -255,9 +273,24 @@ def check_in_a_process(tmp_path: Path, scene: str, *args: str) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.fixture(scope="module")
+def from_scratch(tmp_path_factory):
+    """``scene -> (its folder, its learning check)``: each scene trained from random weights once, for its own
+    check and as the start of the other's fine-tune."""
+    runs: dict[str, tuple[Path, dict]] = {}
+
+    def get(scene: str) -> tuple[Path, dict]:
+        if scene not in runs:
+            folder = tmp_path_factory.mktemp(scene)
+            runs[scene] = folder, check_in_a_process(folder, scene)
+        return runs[scene]
+
+    return get
+
+
 @pytest.mark.parametrize("scene", ["corridor", "slow_room"])
-def test_tiny_learns_depth(tmp_path, scene):
-    res = check_in_a_process(tmp_path, scene)
+def test_tiny_learns_depth(from_scratch, scene):
+    res = from_scratch(scene)[1]
     print(f"learning check ({scene}): AbsRel (lsqr, %) trained {res['trained']:.2f} vs constant "
           f"{res['constant']:.2f} ({res['trained'] / res['constant']:.2f}x) after {STEPS} steps in "
           f"{res['seconds']:.0f} s; fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation "
@@ -270,30 +303,21 @@ def test_tiny_learns_depth(tmp_path, scene):
         assert res["demo"]["beats_constant"], res["demo"]  # `make demo` shows this model in green
 
 
-# Starting from weights (issue 26): `tiny` trained 300 steps on one scene, then fine-tuned 300 steps with `--init` on
-# the other. From scratch, the slow room reaches 0.774x the constant (seed 0, docs/experiments/
-# 2026-12-tiny-and-the-slow-room.md); issue 26 asks for at most 0.7x from weights, 0.5x as the goal. Measured once
-# (seed 0, 2026-12-19, 2 shared cores): corridor 0.70x, then the slow room 0.81x with a disparity spread of 0.026 and
-# fx/W 0.239 against 0.75: the target is not met, and the pose net does not carry the corridor's motion over. The
-# suite holds the check to bounds above that (a guard against a broken --init, not the issue's target).
-FINE_TUNE = ("corridor", "slow_room")  # pretrain on the first, fine-tune on the second
-FROM_SCRATCH = {"slow_room": 0.774, "corridor": 0.700}
-FINE_TUNE_RATIO = 0.85  # the from-scratch bound (RATIO)
-FINE_TUNE_SPREAD = 0.02  # a collapsed net has 0 to 0.008
-
-
-def test_tiny_fine_tunes_from_weights(tmp_path):
-    first, second = FINE_TUNE
-    pre = check_in_a_process(tmp_path / "pre", first)
-    res = check_in_a_process(tmp_path / "fine", second, "--init", str(tmp_path / "pre" / "run" / "last.pt"))
-    print(f"learning check from weights ({first} {STEPS} steps, then {second} {STEPS} steps with --init): AbsRel "
-          f"(lsqr, %) {res['trained']:.2f} vs constant {res['constant']:.2f} ({res['trained'] / res['constant']:.2f}x;"
-          f" from scratch {FROM_SCRATCH[second]:.2f}x, and {pre['trained'] / pre['constant']:.2f}x on the {first} "
-          f"it started from); fx/W learned {res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation direction "
-          f"(cos) {res['pose']['cos']:.2f}; mean |yaw| learned {res['pose']['yaw']:.2f}, true "
-          f"{res['pose']['yaw_true']:.2f} degrees")
+FINE_TUNE_NOTE
+@pytest.mark.parametrize("first, second", FINE_TUNES)
+def test_tiny_fine_tunes_from_weights(from_scratch, tmp_path, first, second):
+    pre_dir, pre = from_scratch(first)
+    scratch = from_scratch(second)[1]
+    res = check_in_a_process(tmp_path, second, "--init", str(pre_dir / "run" / "last.pt"), *FINE_TUNE_ARGS)
+    ratio = res["trained"] / res["constant"]
+    print(f"learning check from weights ({first} {STEPS} steps, then {second} {STEPS} steps with --init "
+          f"{' '.join(FINE_TUNE_ARGS)}): AbsRel (lsqr, %) {res['trained']:.2f} vs constant {res['constant']:.2f} "
+          f"({ratio:.2f}x; from scratch {scratch['trained'] / scratch['constant']:.2f}x, and "
+          f"{pre['trained'] / pre['constant']:.2f}x on the {first} it started from); fx/W learned "
+          f"{res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation direction (cos) {res['pose']['cos']:.2f}; "
+          f"mean |yaw| learned {res['pose']['yaw']:.2f}, true {res['pose']['yaw_true']:.2f} degrees")
     assert res["skipped"] == 0 and res["spread"] >= FINE_TUNE_SPREAD, res
-    assert res["trained"] <= FINE_TUNE_RATIO * res["constant"], res
+    assert ratio <= FINE_TUNE_RATIO[second], res
 
 
 def main(argv: list[str]) -> dict:
@@ -307,8 +331,10 @@ def main(argv: list[str]) -> dict:
     p.add_argument("--given", choices=ORACLES, help="train with this part of the truth and the true K")
     p.add_argument("--steps", type=int, default=STEPS, help="a multiple of tiny's epoch (default %(default)s)")
     p.add_argument("--init", type=Path, help="start both nets from this checkpoint (kbr train fit --init)")
+    p.add_argument("--true-K", action="store_true", help="train with the scene's K (written into the index)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override (repeatable)")
     a = p.parse_args(argv)
-    return learning_check(a.dir, a.scene, a.seed, a.given, a.steps, a.init)
+    return learning_check(a.dir, a.scene, a.seed, a.given, a.steps, a.init, tuple(a.set), a.true_K)
 
 
 if __name__ == "__main__":

@@ -199,3 +199,40 @@ def test_init_says_which_nets_start_fresh(tmp_path, mini, capsys):
     fit(tiny_cfg(**STILL), [mini], tmp_path / "c", device="cpu", max_steps=1, progress=False,
         init=tmp_path / "b" / "best.pt")
     assert "(a kbr checkpoint): depth net\n" in capsys.readouterr().out
+
+
+def test_init_nets_picks_which_nets_the_checkpoint_fills(tmp_path, mini, capsys):
+    """--init-nets depth: the depth net from the checkpoint, the pose net fresh (what the learning check measured
+    for a pose net trained on another scene's motion, issue 26); --init-nets pose: the reverse."""
+    fit(tiny_cfg(**STILL), [mini], tmp_path / "a", device="cpu", max_steps=1, progress=False)
+    src = load_checkpoint(tmp_path / "a" / "last.pt")["model"]
+    torch.manual_seed(123)  # fresh nets that differ from run a's
+    fit(tiny_cfg(**STILL, seed=5), [mini], tmp_path / "d", device="cpu", max_steps=1, progress=False,
+        init=tmp_path / "a" / "last.pt", init_nets=("depth",))
+    out = capsys.readouterr().out
+    assert f"init: from {tmp_path / 'a' / 'last.pt'} (a kbr checkpoint): depth net\n" in out
+    assert "init: fresh: pose net (not in --init-nets; from model.pose.pretrained=False), optimizer" in out
+    d = load_checkpoint(tmp_path / "d" / "last.pt")["model"]
+    assert same(d["depth"], src["depth"]) and not same(d["pose"], src["pose"])
+    weights = yaml.safe_load((tmp_path / "d" / "config.yaml").read_text())["resolved"]["weights"]
+    assert weights["pose"] == {"pretrained": False} and weights["depth"]["init"] == str(tmp_path / "a" / "last.pt")
+
+    fit(tiny_cfg(**STILL, seed=5), [mini], tmp_path / "p", device="cpu", max_steps=1, progress=False,
+        init=tmp_path / "a" / "last.pt", init_nets=("pose",))
+    assert "init: fresh: depth net (not in --init-nets; from model.depth.pretrained=False)" in capsys.readouterr().out
+    p = load_checkpoint(tmp_path / "p" / "last.pt")["model"]
+    assert same(p["pose"], src["pose"]) and not same(p["depth"], src["depth"])
+
+
+def test_init_nets_names_the_choices(tmp_path, mini):
+    from typer.testing import CliRunner
+
+    from train.cli import app
+
+    fit(tiny_cfg(**STILL), [mini], tmp_path / "a", device="cpu", max_steps=1, progress=False)
+    r = CliRunner().invoke(app, ["fit", "--config", "tiny", "--data", str(mini), "--out", str(tmp_path / "r"),
+                                 "--device", "cpu", "--no-progress", "--init", str(tmp_path / "a" / "last.pt"),
+                                 "--init-nets", "depth,posenet"])
+    assert r.exit_code == 2 and r.output.strip().splitlines()[-1] == (
+        "error: --init-nets depth,posenet: choose depth, pose or depth,pose"), r.output
+    assert not (tmp_path / "r").exists()
