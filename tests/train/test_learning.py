@@ -189,7 +189,7 @@ def oracle_model(module, scene, scale: float, given: str) -> type:
 
 def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | None = None,
                    steps: int = STEPS, init: Path | None = None, sets: tuple[str, ...] = (),
-                   true_K: bool = False) -> dict:
+                   true_K: bool = False, init_nets: tuple[str, ...] = ("depth", "pose")) -> dict:
     """Render, curate, train `tiny`, score the held-out frames: the two AbsRels, fx/W learned and true, and the
     learned pose against the true one (:func:`pose_against_truth`).
 
@@ -198,6 +198,7 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
     stretched to it, the drop at the same share of training. ``init``: start both nets from this checkpoint
     (``kbr train fit --init``, issue 26). ``sets``: more ``KEY=VALUE`` overrides (``--set``), after the check's own.
     ``true_K``: write the scene's K into the index (as ``--colmap`` would) and train with ``model.pose.learn_K=false``.
+    ``init_nets``: the nets ``init`` fills (``--init-nets``).
     """
     over = OVERRIDES + [f"seed={seed}", *sets] + (["model.pose.learn_K=false"] if true_K else [])
     cfg = load_config("tiny", over)
@@ -219,7 +220,7 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
     torch.manual_seed(seed)
     model_cls = oracle_model(module, scene, TRUE_POSE_SCALE[scene_name], given) if given else KBRModel
     summary = fit(cfg, [data], tmp_path / "run", device="cpu", max_steps=steps, progress=False, model_cls=model_cls,
-                  init=init)
+                  init=init, init_nets=init_nets)
 
     index = pq.read_table(data / "index" / "frames.parquet").to_pylist()
     rows = [x for x in index if x["split"] == "val"]
@@ -303,7 +304,19 @@ def test_tiny_learns_depth(from_scratch, scene):
         assert res["demo"]["beats_constant"], res["demo"]  # `make demo` shows this model in green
 
 
-FINE_TUNE_NOTE
+# Starting from weights (issue 26): `tiny` trained 300 steps from random weights on one scene (the from-scratch check
+# above), then fine-tuned 300 steps with `--init` on the other, both ways. Measured (seed 0, OMP_NUM_THREADS=1,
+# 2026-12-20; docs/experiments/2026-12-20-fine-tuning-from-weights.md), held-out lsqr AbsRel over the best constant's:
+#   corridor -> slow room: from scratch 0.748, --init both nets 0.766, --init-nets depth 0.721
+#   slow room -> corridor: from scratch 0.676, --init both nets 0.634, --init-nets depth 0.606
+# A pose net trained on another scene's motion holds the fine-tune back (trained 900 steps on the corridor, it drives
+# the slow room's depth to collapse: 0.982, spread 0), so the check fine-tunes the depth net (`--init-nets depth`).
+# Issue 26's 0.7 is met on the corridor, not on the slow room. The suite holds each to a bound above those figures
+# (the runs here use 2 threads, which moves them) that a broken --init or a collapse (0.93 to 1.0) does not pass.
+FINE_TUNES = [("corridor", "slow_room"), ("slow_room", "corridor")]  # pretrain on the first, fine-tune on the second
+FINE_TUNE_ARGS = ("--init-nets", "depth")
+FINE_TUNE_RATIO = {"slow_room": 0.8, "corridor": 0.75}
+FINE_TUNE_SPREAD = 0.03  # a collapsed net has 0 to 0.008
 @pytest.mark.parametrize("first, second", FINE_TUNES)
 def test_tiny_fine_tunes_from_weights(from_scratch, tmp_path, first, second):
     pre_dir, pre = from_scratch(first)
@@ -331,10 +344,12 @@ def main(argv: list[str]) -> dict:
     p.add_argument("--given", choices=ORACLES, help="train with this part of the truth and the true K")
     p.add_argument("--steps", type=int, default=STEPS, help="a multiple of tiny's epoch (default %(default)s)")
     p.add_argument("--init", type=Path, help="start both nets from this checkpoint (kbr train fit --init)")
+    p.add_argument("--init-nets", default="depth,pose", help="the nets --init fills (default %(default)s)")
     p.add_argument("--true-K", action="store_true", help="train with the scene's K (written into the index)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override (repeatable)")
     a = p.parse_args(argv)
-    return learning_check(a.dir, a.scene, a.seed, a.given, a.steps, a.init, tuple(a.set), a.true_K)
+    return learning_check(a.dir, a.scene, a.seed, a.given, a.steps, a.init, tuple(a.set), a.true_K,
+                          tuple(a.init_nets.split(",")))
 
 
 if __name__ == "__main__":
