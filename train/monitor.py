@@ -63,6 +63,8 @@ class CollapseMonitor:
             weights can dip below it at its first validation (0.007-0.0095 at step 50 in `tiny` runs that
             then learned; issue 16) and the next one tells it from a collapsed net (0 to 0.004).
 
+        hint: appended to the constant-depth warning (the trainer's: what in this run's start can cause it).
+
     Attributes:
         warnings: every warning raised, as ``{"step", "warning", "value", "message"}`` (at most one per kind
             while the condition lasts; a new one when it comes back after clearing).
@@ -72,6 +74,7 @@ class CollapseMonitor:
     max_masked: float = MAX_MASKED
     window: int = WINDOW
     patience: int = PATIENCE
+    hint: str = ""
     warnings: list[dict] = field(default_factory=list)
 
     def __post_init__(self):
@@ -112,7 +115,7 @@ class CollapseMonitor:
         return self._raise("constant_depth", self._low >= self.patience, step, spread,
                            f"step {step}: predicted disparity spreads by {spread:.2g} (std / mean) over a "
                            f"validation batch (below {self.min_spread:g}): the depth net predicts a constant "
-                           f"depth (collapsed), whatever the loss does")
+                           f"depth (collapsed), whatever the loss does{self.hint}")
 
     def summary(self) -> list[str]:
         """The warnings' messages, in the order they were raised."""

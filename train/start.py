@@ -195,6 +195,17 @@ def plan_start(cfg: Config, out: Path, resumed: bool, init: str | Path | None,
     return Start(_without_weights(cfg, states), weights, states, kind, notes)
 
 
+def collapse_hint(weights: dict) -> str:
+    """What the collapse warning adds for a run whose pose net came from ``--init``.
+
+    ``weights`` is ``resolved.weights`` (a resumed run keeps its first start's). A pose net trained on another scene's
+    motion can drive the depth to a constant (issue 26; docs/experiments/2026-12-20-fine-tuning-from-weights.md).
+    """
+    if "init" in (weights.get("pose") or {}):
+        return "; the pose net came from --init: try --init-nets depth (a fresh pose net)"
+    return ""
+
+
 def load_pose_state(net: torch.nn.Module, state: dict, path: str | Path) -> list[str]:
     """Load a pose-net state dict; heads the checkpoint lacks (or the net lacks) stay as they are.
 

@@ -52,7 +52,7 @@ from train.monitor import CollapseMonitor
 from train.objective import KBRModel
 from train.runlog import RunLog
 from train.schedule import describe_schedule
-from train.start import apply_start, plan_start
+from train.start import apply_start, collapse_hint, plan_start
 from train.state import Run, build_run, current_epoch, resume_run, save_run, save_weights
 from train.validation import to_device, validate_datasets
 
@@ -253,7 +253,8 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
                  tb=out / "tb" if is_main and tc.tensorboard else None)
     t0 = time.perf_counter()
     epoch_losses, last_loss, rate = [], float("nan"), 0.0
-    monitor = CollapseMonitor()  # a collapsed depth net still lowers the loss: say so in the log and summary
+    # a collapsed depth net still lowers the loss: say so in the log and summary
+    monitor = CollapseMonitor(hint=collapse_hint(start.weights))
     if is_main:
         print("\n".join(describe_schedule(cfg, [s.spec for s in train_sets], batches_per_epoch, total, drop_at,
                                            run.state["step"], stop, world)), flush=True)

@@ -85,3 +85,19 @@ def test_fit_warns_in_the_log_and_the_summary(tmp_path):
     assert all(r["message"] in summary["warnings"] for r in warned)
     val = [r for r in recs if "val_loss" in r]
     assert val and all(r["val_disp_spread"] >= 0 for r in val)  # every validation measures the spread
+
+
+def test_a_collapse_after_an_init_pose_net_suggests_a_fresh_one(tmp_path, mini):
+    from tests.helpers import tiny_cfg
+    from train.start import collapse_hint, plan_start
+    from train.trainer import fit
+
+    fit(tiny_cfg(), [mini], tmp_path / "a", device="cpu", max_steps=1, progress=False)
+    both = plan_start(tiny_cfg(), tmp_path / "b", False, tmp_path / "a" / "last.pt")
+    depth = plan_start(tiny_cfg(), tmp_path / "b", False, tmp_path / "a" / "last.pt", ("depth",))
+    assert collapse_hint(both.weights) == "; the pose net came from --init: try --init-nets depth (a fresh pose net)"
+    assert collapse_hint(depth.weights) == "" and collapse_hint(plan_start(tiny_cfg(), tmp_path / "b", False,
+                                                                           None).weights) == ""
+    m = CollapseMonitor(patience=1, hint=collapse_hint(both.weights))
+    assert m.validation(100, 1e-5)["message"].endswith("whatever the loss does; the pose net came from --init: try "
+                                                       "--init-nets depth (a fresh pose net)")
