@@ -311,8 +311,9 @@ def test_tiny_learns_depth(from_scratch, scene):
 #   slow room -> corridor: from scratch 0.676, --init both nets 0.634, --init-nets depth 0.606
 # A pose net trained on another scene's motion holds the fine-tune back (trained 900 steps on the corridor, it drives
 # the slow room's depth to collapse: 0.982, spread 0), so the check fine-tunes the depth net (`--init-nets depth`).
-# Issue 26's 0.7 is met on the corridor, not on the slow room. The suite holds each to a bound above those figures
-# (the runs here use 2 threads, which moves them) that a broken --init or a collapse (0.93 to 1.0) does not pass.
+# Issue 26's 0.7 is met on the corridor, not on the slow room. In the suite (2 threads, 2026-12-20): from scratch
+# 0.70 / 0.73, fine-tuned 0.73 on the slow room and 0.61 on the corridor. Each is held to a bound above those that a
+# broken --init or a collapse (0.93 to 1.0) does not pass.
 FINE_TUNES = [("corridor", "slow_room"), ("slow_room", "corridor")]  # pretrain on the first, fine-tune on the second
 FINE_TUNE_ARGS = ("--init-nets", "depth")
 FINE_TUNE_RATIO = {"slow_room": 0.8, "corridor": 0.75}
