@@ -46,8 +46,9 @@ def fit(
                                                     "last.pt/best.pt or the KBR authors' Lightning .ckpt: the depth "
                                                     "net, and the pose net where present); optimizer fresh; ignored "
                                                     "when OUT resumes")] = None,
-    init_nets: Annotated[str, Opt("--init-nets", help="the nets --init fills: depth, pose or depth,pose (the "
-                                                      "others start from model.*.pretrained)")] = "depth,pose",
+    init_nets: Annotated[str | None, Opt("--init-nets", help="the nets --init fills: depth, pose or depth,pose "
+                                                             "(default; the others start from "
+                                                             "model.*.pretrained)")] = None,
 ) -> None:
     """Train: writes OUT/{config.yaml, log.jsonl, last.pt, best.pt}."""
     from train.config import ConfigError, load_config
@@ -65,6 +66,8 @@ def fit(
     for d in data:
         if not (d / "index" / "frames.parquet").is_file():
             raise _fail(f"--data {d}: no index/frames.parquet (pass DIR/<dataset> of a curated dataset)")
+    if init_nets is not None and init is None:
+        raise _fail(f"--init-nets {init_nets}: needs --init CKPT")
     if init is not None and not init.is_file():
         raise _fail(f"--init {init}: no such checkpoint")
     if device == "cuda":
@@ -78,7 +81,7 @@ def fit(
     try:
         summary = run_fit(cfg, data, out, device=device, max_steps=max_steps, resume=not no_resume,
                           progress=not no_progress, init=init,
-                          init_nets=tuple(x.strip() for x in init_nets.split(",") if x.strip()))
+                          init_nets=tuple(x.strip() for x in (init_nets or "depth,pose").split(",") if x.strip()))
     except (ConfigError, DataError) as e:
         raise _fail(str(e)) from None
     finally:

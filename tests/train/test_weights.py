@@ -236,3 +236,6 @@ def test_init_nets_names_the_choices(tmp_path, mini):
     assert r.exit_code == 2 and r.output.strip().splitlines()[-1] == (
         "error: --init-nets depth,posenet: choose depth, pose or depth,pose"), r.output
     assert not (tmp_path / "r").exists()
+    r = CliRunner().invoke(app, ["fit", "--config", "tiny", "--data", str(mini), "--out", str(tmp_path / "r"),
+                                 "--device", "cpu", "--init-nets", "depth"])
+    assert r.exit_code == 2 and r.output.strip().splitlines()[-1] == "error: --init-nets depth: needs --init CKPT"
