@@ -34,10 +34,11 @@ def test_sigint_saves_the_step_and_the_same_command_resumes_exactly(mini, tmp_pa
         if step == 2:
             os.kill(os.getpid(), signal.SIGINT)  # a real signal, delivered to this (main) thread
 
+    before = signal.getsignal(signal.SIGINT)  # Python's default_int_handler, or SIG_IGN under a background job
     first = fit(cfg, [mini], tmp_path / "run", device="cpu", max_steps=6, progress=False, on_step=ctrl_c)
     assert first["interrupted"] == "SIGINT" and first["steps"] == 3  # the step under way when it came is kept
     assert torch.load(tmp_path / "run" / "last.pt", weights_only=False)["step"] == 3
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
     second = fit(cfg, [mini], tmp_path / "run", device="cpu", max_steps=6, progress=False)
     assert second["resumed"] and second["steps"] == 6 and second["interrupted"] is None
     torch.testing.assert_close(_depth_params(tmp_path / "run" / "last.pt"),
