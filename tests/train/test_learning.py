@@ -305,27 +305,31 @@ def test_tiny_learns_depth(from_scratch, scene):
 
 
 # Starting from weights (issue 26): `tiny` trained 300 steps from random weights on one scene (the from-scratch check
-# above), then fine-tuned 300 steps with `--init` on the other, both ways. Measured (seed 0, OMP_NUM_THREADS=1,
-# 2026-12-20; docs/experiments/2026-12-20-fine-tuning-from-weights.md), held-out lsqr AbsRel over the best constant's:
-#   corridor -> slow room: from scratch 0.748, --init both nets 0.766, --init-nets depth 0.721
-#   slow room -> corridor: from scratch 0.676, --init both nets 0.634, --init-nets depth 0.606
-# A pose net trained on another scene's motion holds the fine-tune back (trained 900 steps on the corridor, it drives
-# the slow room's depth to collapse: 0.982, spread 0), so the check fine-tunes the depth net (`--init-nets depth`).
-# Issue 26's 0.7 is met on the corridor, not on the slow room. In the suite (2 threads, 2026-12-20): from scratch
-# 0.70 / 0.73, fine-tuned 0.73 on the slow room and 0.61 on the corridor. Each is held to a bound above those that a
-# broken --init or a collapse (0.93 to 1.0) does not pass.
-FINE_TUNES = [("corridor", "slow_room"), ("slow_room", "corridor")]  # pretrain on the first, fine-tune on the second
-FINE_TUNE_ARGS = ("--init-nets", "depth")
-FINE_TUNE_RATIO = {"slow_room": 0.8, "corridor": 0.75}
-FINE_TUNE_SPREAD = 0.03  # a collapsed net has 0 to 0.008
+# above), then fine-tuned 300 steps with `--init` (both nets, the default) on the other, both ways. Measured
+# (OMP_NUM_THREADS=1, 2026-12-20, seeds 0 / 1; docs/experiments/2026-12-20-fine-tuning-from-weights.md), held-out
+# lsqr AbsRel over the best constant's:
+#   slow room -> corridor: from scratch 0.676 / 0.752, --init 0.634 / 0.619, --init-nets depth 0.606 / 0.767
+#   corridor -> slow room: from scratch 0.748 / 0.737, --init 0.766 / 0.755, --init-nets depth 0.721 / 0.991
+# Issue 26's 0.7 is met on the corridor, not on the slow room, whose limit is its pose net (issue 16). Either start
+# can collapse the slow room's depth (--init-nets depth on seed 1; --init from a 900-step corridor run). The suite
+# holds the corridor to the issue's 0.7 (0.56 in the suite, 2 threads, 2026-12-20) and the slow room to a bound above
+# its figures (0.81 in the suite, spread 0.026) that a broken --init or a collapse (0.93 to 1.0, spread below 0.008)
+# does not pass.
+FINE_TUNES = [("slow_room", "corridor"), ("corridor", "slow_room")]  # pretrain on the first, fine-tune on the second
+FINE_TUNE_ARGS: tuple[str, ...] = ()  # --init's default: both nets
+FINE_TUNE_RATIO = {"corridor": 0.7, "slow_room": 0.85}
+FINE_TUNE_SPREAD = 0.02  # a collapsed net has 0 to 0.008
+
+
 @pytest.mark.parametrize("first, second", FINE_TUNES)
 def test_tiny_fine_tunes_from_weights(from_scratch, tmp_path, first, second):
     pre_dir, pre = from_scratch(first)
     scratch = from_scratch(second)[1]
     res = check_in_a_process(tmp_path, second, "--init", str(pre_dir / "run" / "last.pt"), *FINE_TUNE_ARGS)
     ratio = res["trained"] / res["constant"]
-    print(f"learning check from weights ({first} {STEPS} steps, then {second} {STEPS} steps with --init "
-          f"{' '.join(FINE_TUNE_ARGS)}): AbsRel (lsqr, %) {res['trained']:.2f} vs constant {res['constant']:.2f} "
+    how = " ".join(FINE_TUNE_ARGS) or "(both nets)"
+    print(f"learning check from weights ({first} {STEPS} steps, then {second} {STEPS} steps with --init {how}): "
+          f"AbsRel (lsqr, %) {res['trained']:.2f} vs constant {res['constant']:.2f} "
           f"({ratio:.2f}x; from scratch {scratch['trained'] / scratch['constant']:.2f}x, and "
           f"{pre['trained'] / pre['constant']:.2f}x on the {first} it started from); fx/W learned "
           f"{res['fx_w']:.3f}, true {res['fx_w_true']:.3f}; translation direction (cos) {res['pose']['cos']:.2f}; "
