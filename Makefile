@@ -23,15 +23,15 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 # rendered frames with exact depth, then renders a corridor with depth, curates it, trains `tiny` on it and scores
 # the trained model on its held-out frames beside a constant depth and a row prior (red, exit 1, if it learned nothing).
 demo: setup
-	$(BIN)/python -m eval.synth clips demo/videos
+	$(BIN)/python -m kbr.eval.synth clips demo/videos
 	$(BIN)/kbr curate all demo/videos/demo.csv --root demo/data --jobs $(JOBS) --split-gap 10
 	$(BIN)/kbr curate all demo/videos/cribstv_demo.csv --root demo/data --jobs $(JOBS)
-	$(BIN)/python -m eval.demo demo/eval --index demo/data/demo/index/frames.parquet
-	$(BIN)/python -m eval.synth corridor demo/videos/corridor
+	$(BIN)/python -m kbr.eval.demo demo/eval --index demo/data/demo/index/frames.parquet
+	$(BIN)/python -m kbr.eval.synth corridor demo/videos/corridor
 	$(BIN)/kbr curate all demo/videos/corridor/corridor.csv --root demo/data --trim-s 0 --keep 50 --every 50 \
 		--split-gap 5
 	$(BIN)/kbr train fit --config tiny --data demo/data/corridor --out demo/runs/tiny --max-steps 300
-	$(BIN)/python -m eval.demo_trained demo/eval_trained --data demo/data/corridor --run demo/runs/tiny
+	$(BIN)/python -m kbr.eval.demo_trained demo/eval_trained --data demo/data/corridor --run demo/runs/tiny
 
 test: setup
 	$(BIN)/ruff check .

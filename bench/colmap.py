@@ -22,9 +22,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from curate.intrinsics import colmap
-from curate.intrinsics.estimate import IntrinsicsParams, IntrinsicsTask, estimate_video, read_frames
-from eval.synth.room import render_room
+from kbr.curate.intrinsics import colmap
+from kbr.curate.intrinsics.estimate import IntrinsicsParams, IntrinsicsTask, estimate_video, read_frames
+from kbr.eval.synth.room import render_room
 
 
 def main() -> None:

@@ -50,11 +50,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import eval.metrics as metrics_module
-from eval.demo import noisy_prediction
-from eval.score import ScoreConfig, score
-from eval.synth.planes import render_scene
-from eval.targets import Targets
+import kbr.eval.metrics as metrics_module
+from kbr.eval.demo import noisy_prediction
+from kbr.eval.score import ScoreConfig, score
+from kbr.eval.synth.planes import render_scene
+from kbr.eval.targets import Targets
 
 SEARCH = metrics_module.cloud_distances  # what ``kbr eval score`` runs
 

@@ -20,7 +20,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from eval.synth.clips import render_video  # noqa: E402
+from kbr.eval.synth.clips import render_video  # noqa: E402
 from tests.helpers import Server, write_manifest  # noqa: E402
 
 FAST = ["--trim-s", "2", "--keep", "10", "--every", "25", "--retries", "0", "--split-gap", "5"]
@@ -59,7 +59,7 @@ def main() -> None:
         manifest = write_manifest(tmp / "bench.csv", [
             {"video_id": f"c{i}", "url": server.url(f"c{i}.mp4"), "category": "natural"}
             for i in range(args.videos)])
-        base = [sys.executable, "-m", "curate", "all", str(manifest), *FAST]
+        base = [sys.executable, "-m", "kbr.curate", "all", str(manifest), *FAST]
         runs = {"local --jobs 1": ["--jobs", "1"], f"local --jobs {cpus}": ["--jobs", str(cpus)],
                 f"ray --ray-cpus {cpus}": ["--executor", "ray", "--ray-cpus", str(cpus)]}
         times: dict[str, list[float]] = {name: [] for name in runs}

@@ -24,8 +24,8 @@ import av
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from curate.frames import FrameParams, FrameTask, extract_video
-from eval.synth.clips import render_video
+from kbr.curate.frames import FrameParams, FrameTask, extract_video
+from kbr.eval.synth.clips import render_video
 
 
 def ours(clip: Path, work: Path, seek: bool = True) -> tuple[int, int]:

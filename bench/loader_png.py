@@ -74,7 +74,7 @@ def decode_s(path: Path, reps: int = 5, draft: tuple[int, int] | None = None) ->
 
 def loader_rate(cfg, data: Path, n_batches: int) -> float:
     """Samples/s of the training loader on `data` in this process (one core)."""
-    from train.loader import build_datasets, build_loader
+    from kbr.train.loader import build_datasets, build_loader
 
     bs = cfg.data.batch_size
     sets = build_datasets(cfg, [data])
@@ -98,8 +98,8 @@ def main() -> None:
     import torch
     from train_step import write_frames
 
-    from curate.imports.kitti import import_kitti
-    from train.config import load_config
+    from kbr.curate.imports.kitti import import_kitti
+    from kbr.train.config import load_config
 
     torch.set_num_threads(1)
     cfg = load_config(args.config, [*args.set, "model.depth.pretrained=false", "model.pose.pretrained=false",

@@ -18,8 +18,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from curate.shots.detect import DetectParams, ShotTask, detect_video, find_cuts
-from eval.synth.clips import Shot, render_tour
+from kbr.curate.shots.detect import DetectParams, ShotTask, detect_video, find_cuts
+from kbr.eval.synth.clips import Shot, render_tour
 
 
 def full_res_defaults(path: Path) -> list[tuple[float, float]]:

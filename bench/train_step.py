@@ -35,7 +35,7 @@ def write_frames(root: Path, n: int = 60, size: tuple[int, int] = (1280, 720)) -
     import pyarrow as pa
     from PIL import Image
 
-    from curate.index import FRAMES, write_table
+    from kbr.curate.index import FRAMES, write_table
 
     rng = np.random.default_rng(0)
     w, h = size
@@ -57,8 +57,8 @@ def data_wait(cfg, data: Path, bs: int, workers: int, dev, model, opt, steps: in
     """The share of wall time a training loop spends waiting for the loader (photometric on the device)."""
     import torch
 
-    from train.augment import apply_batch
-    from train.loader import build_datasets, build_loader
+    from kbr.train.augment import apply_batch
+    from kbr.train.loader import build_datasets, build_loader
 
     sets = build_datasets(cfg, [data], defer_photometric=True)
     loader = build_loader(sets, [bs * (steps + 1)], bs, workers)
@@ -99,10 +99,10 @@ def main() -> None:
 
     import torch
 
-    from train.augment import apply_batch
-    from train.config import load_config
-    from train.loader import build_datasets, build_loader
-    from train.objective import KBRModel
+    from kbr.train.augment import apply_batch
+    from kbr.train.config import load_config
+    from kbr.train.loader import build_datasets, build_loader
+    from kbr.train.objective import KBRModel
 
     sets_ = [*args.set, "model.depth.pretrained=false", "model.pose.pretrained=false"]  # no hub here
     if args.batch_size:

@@ -25,7 +25,7 @@ from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from curate.verify import check_images
+from kbr.curate.verify import check_images
 
 
 def write_images(folder: Path, n: int, width: int, height: int) -> pa.Table:

@@ -1,3 +1,3 @@
-from curate.cli import app
+from kbr.curate.cli import app
 
-app(prog_name="python -m curate")
+app(prog_name="python -m kbr.curate")

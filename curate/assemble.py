@@ -13,17 +13,17 @@ import json
 import numpy as np
 import pyarrow as pa
 
-from curate.config import CurateConfig
-from curate.frames import DONE, FAILED, verify
-from curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_index
-from curate.intrinsics.camera import DISTORTION
-from curate.intrinsics.resolve import camera
-from curate.manifest import ManifestRow
-from curate.sampling import assign_shot_splits, assign_splits
-from curate.shots.contact import write_html, write_png
-from curate.state import Plan, plans
-from curate.status import IO_ERROR, OK
-from curate.util import read_json, redact_url
+from kbr.curate.config import CurateConfig
+from kbr.curate.frames import DONE, FAILED, verify
+from kbr.curate.index import FRAMES, SCENES, VIDEOS, index_dir, write_index
+from kbr.curate.intrinsics.camera import DISTORTION
+from kbr.curate.intrinsics.resolve import camera
+from kbr.curate.manifest import ManifestRow
+from kbr.curate.sampling import assign_shot_splits, assign_splits
+from kbr.curate.shots.contact import write_html, write_png
+from kbr.curate.state import Plan, plans
+from kbr.curate.status import IO_ERROR, OK
+from kbr.curate.util import read_json, redact_url
 
 
 def _video_row(p: Plan, done: dict | None, cfg: CurateConfig) -> dict:

@@ -19,12 +19,12 @@ from typing import Annotated
 
 import typer
 
-from curate.config import bounds
-from curate.download.fetch import FORMAT, DownloadOptions, parse_extractor_args
-from curate.download.limiter import Limits
-from curate.executor import RayOptions, parse_resources
-from curate.import_cli import app as import_app
-from curate.manifest import ManifestError, read_manifest
+from kbr.curate.config import bounds
+from kbr.curate.download.fetch import FORMAT, DownloadOptions, parse_extractor_args
+from kbr.curate.download.limiter import Limits
+from kbr.curate.executor import RayOptions, parse_resources
+from kbr.curate.import_cli import app as import_app
+from kbr.curate.manifest import ManifestError, read_manifest
 
 app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests.", no_args_is_help=True,
                   add_completion=False)
@@ -238,9 +238,9 @@ def _exit_status(rows: list, cfg, stages: tuple[str, ...], s: dict) -> int:
     """0 when every row is ``ok``, else 1; a download-only run counts the downloads (frames come later)."""
     if stages != ("download",) or s.get("index_error"):  # (the index not written: a full disk)
         return 0 if s["videos"]["ok"] == s["videos"]["total"] and not s.get("index_error") else 1
-    from curate.pipeline import console
-    from curate.status import OK
-    from curate.util import read_json
+    from kbr.curate.pipeline import console
+    from kbr.curate.status import OK
+    from kbr.curate.util import read_json
 
     ok = sum((read_json(cfg.videos_dir / f"{r.video_id}.json") or {}).get("status") == OK for r in rows)
     console.print(f"downloads: {ok}/{len(rows)} ok")
@@ -252,10 +252,10 @@ def _config(manifest: Path, o: dict, rows=()):
 
     Only parsing happens here; `CurateConfig` checks the values itself.
     """
-    from curate.config import DEFAULT_TRIM_S, ConfigError, CurateConfig, default_kind, fps_text
-    from curate.curated import not_given
-    from curate.intrinsics.plan import IntrinsicsParams
-    from curate.shots.detect import DetectParams, Thresholds
+    from kbr.curate.config import DEFAULT_TRIM_S, ConfigError, CurateConfig, default_kind, fps_text
+    from kbr.curate.curated import not_given
+    from kbr.curate.intrinsics.plan import IntrinsicsParams
+    from kbr.curate.shots.detect import DetectParams, Thresholds
 
     o = {**{k: v for g in (BASE, EXEC, FRAMES, SHOTS, COLMAP, FORCE) for k, (_, v) in g.items()}, **o}
     o = not_given(o, manifest, rows, lambda note: typer.echo(note, err=True))  # options not typed: as curated
@@ -283,10 +283,10 @@ def _config(manifest: Path, o: dict, rows=()):
 
 
 def _run(manifest: Path, opts: dict, stages: tuple[str, ...]) -> None:
-    from curate.executor import ExecutorError
-    from curate.pipeline import OptionsChanged, console, run
-    from curate.report import print_summary
-    from curate.util import LockError
+    from kbr.curate.executor import ExecutorError
+    from kbr.curate.pipeline import OptionsChanged, console, run
+    from kbr.curate.report import print_summary
+    from kbr.curate.util import LockError
 
     rows = _load(manifest)
     cfg = _config(manifest, opts, rows)
@@ -361,7 +361,7 @@ def verify(data: Annotated[Path, typer.Argument(help="ROOT/<dataset>: a curated 
            repair: Annotated[bool, Opt("--repair", help="re-extract damaged videos whose source is good")] = False,
            jobs: Annotated[int, Opt("--jobs", "-j", min=1, help="threads decoding images")] = 2) -> None:
     """Decode every stored image; mark the videos whose images fail (exit 1; --repair re-extracts them)."""
-    from curate.verify import run
+    from kbr.curate.verify import run
 
     lines, code = run(data, repair, jobs)
     typer.echo("\n".join(lines), err=code == 2)
@@ -386,7 +386,7 @@ DATA = Annotated[Path, typer.Argument(help="ROOT/<dataset>: a curated dataset")]
 def export_splits(data: DATA, out: Annotated[Path, Opt("--out", help="folder for the split files")],
                   force: Annotated[bool, Opt("--force", help="replace split files already in --out")] = False) -> None:
     """Write the index's split as the authors' files: SlowTV all/ + one folder per category, '<seq> <stem>' lines."""
-    from curate.splits import main
+    from kbr.curate.splits import main
 
     raise typer.Exit(main("export", data, out, force))
 
@@ -395,6 +395,6 @@ def export_splits(data: DATA, out: Annotated[Path, Opt("--out", help="folder for
 def check_splits(data: DATA, published: Annotated[Path, typer.Argument(help="the published split folder")],
                  out: Annotated[Path | None, Opt("--out", help="write the report here (JSON)")] = None) -> None:
     """Compare the index's split with a published one per video; exit 0 when all are identical, else 1."""
-    from curate.splits import main
+    from kbr.curate.splits import main
 
     raise typer.Exit(main("check", data, published, out))

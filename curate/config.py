@@ -13,13 +13,13 @@ import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from curate.download.fetch import DownloadOptions, parse_rate
-from curate.executor import EXECUTORS, RayOptions
-from curate.frames import FrameParams, params_options
-from curate.intrinsics.plan import IntrinsicsParams
-from curate.manifest import SAFE_NAME, ManifestRow
-from curate.shots.detect import DETECTORS, DetectParams, ShotTask, Thresholds
-from curate.util import redact_url
+from kbr.curate.download.fetch import DownloadOptions, parse_rate
+from kbr.curate.executor import EXECUTORS, RayOptions
+from kbr.curate.frames import FrameParams, params_options
+from kbr.curate.intrinsics.plan import IntrinsicsParams
+from kbr.curate.manifest import SAFE_NAME, ManifestRow
+from kbr.curate.shots.detect import DETECTORS, DetectParams, ShotTask, Thresholds
+from kbr.curate.util import redact_url
 
 KINDS = ("slowtv", "cribstv")
 IMAGE_FORMATS = ("jpg", "png")

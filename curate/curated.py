@@ -19,8 +19,8 @@ from collections import Counter
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from curate.frames import DONE
-from curate.util import read_json
+from kbr.curate.frames import DONE
+from kbr.curate.util import read_json
 
 
 def _none_or_float(text) -> float | None:
@@ -124,7 +124,7 @@ def not_given(o: dict, manifest: Path, rows: Iterable = (), say: Callable[[str],
     Returns:
         The options, without ``_given``.
     """
-    from curate.config import DEFAULT_TRIM_S, default_kind
+    from kbr.curate.config import DEFAULT_TRIM_S, default_kind
 
     o = dict(o)
     given = o.pop("_given", None)

@@ -21,9 +21,9 @@ from typing import Protocol, TypeVar
 
 from rich.console import Console
 
-from curate.download.limiter import DownloadLimiter, Limits
-from curate.status import CRASHED, IO_ERROR, LOST, StageResult
-from curate.util import die_with_parent, disk_error, release_inherited_locks
+from kbr.curate.download.limiter import DownloadLimiter, Limits
+from kbr.curate.status import CRASHED, IO_ERROR, LOST, StageResult
+from kbr.curate.util import die_with_parent, disk_error, release_inherited_locks
 
 GiB = 1 << 30
 EXECUTORS = ("local", "ray")

@@ -29,11 +29,11 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from curate.index import FRAME_PART
-from curate.sampling import exact, grid_window, kept_blocks, shot_blocks
-from curate.status import OK, RERUN, StageResult
-from curate.util import TMP_MARK, atomic_write_json, commit, fsync_dir, read_json, tmp_name
-from curate.video import VideoError, duration, sample_displayed, upright, upright_size
+from kbr.curate.index import FRAME_PART
+from kbr.curate.sampling import exact, grid_window, kept_blocks, shot_blocks
+from kbr.curate.status import OK, RERUN, StageResult
+from kbr.curate.util import TMP_MARK, atomic_write_json, commit, fsync_dir, read_json, tmp_name
+from kbr.curate.video import VideoError, duration, sample_displayed, upright, upright_size
 
 DONE = "_done.json"
 PART = "_frames.parquet"

@@ -33,9 +33,9 @@ def _fail(msg: str) -> typer.Exit:
 
 def _run(kind: str, src: Path, splits: Path, root: str, dataset: str, jobs: int, transcode: str | None,
          quality: int, wait: bool) -> None:
-    from curate.config import ConfigError, check_root
-    from curate.imports.common import ImportInputError
-    from curate.util import LockError
+    from kbr.curate.config import ConfigError, check_root
+    from kbr.curate.imports.common import ImportInputError
+    from kbr.curate.util import LockError
 
     if transcode not in (None, "jpg"):
         raise _fail(f"--transcode {transcode!r}: jpg is the one choice")
@@ -46,9 +46,9 @@ def _run(kind: str, src: Path, splits: Path, root: str, dataset: str, jobs: int,
     except ConfigError as e:
         raise _fail(str(e)) from None
     if kind == "kitti":
-        from curate.imports.kitti import import_kitti as run
+        from kbr.curate.imports.kitti import import_kitti as run
     else:
-        from curate.imports.mannequin import import_mannequin as run
+        from kbr.curate.imports.mannequin import import_mannequin as run
     try:
         s = run(src, splits, root_path, dataset, jobs=jobs, transcode=transcode, jpeg_quality=quality, wait=wait)
     except (ImportInputError, LockError) as e:

@@ -22,25 +22,25 @@ from pathlib import Path
 import pyarrow as pa
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from curate.assemble import assemble
-from curate.assemble import write as write_index
-from curate.config import CurateConfig
-from curate.download.cookies import sweep_cookie_copies
-from curate.download.fetch import DownloadTask, fetch_video, invalidate
-from curate.download.limiter import Limits
-from curate.executor import STAGES, Executor, ExecutorError, LocalExecutor, RayOptions, StageResult, T, console
-from curate.frames import DONE, FAILED, FrameTask, extract_video, params_options, verify
-from curate.index import index_dir
-from curate.intrinsics import colmap
-from curate.intrinsics.estimate import IntrinsicsTask, estimate_video, read_frames
-from curate.intrinsics.resolve import default_k
-from curate.manifest import ManifestRow
-from curate.ray_executor import RayExecutor
-from curate.report import stats, write_report
-from curate.shots.detect import detect_video
-from curate.state import plans
-from curate.status import IO_ERROR, OK, RERUN
-from curate.util import atomic_write_json, read_json, run_lock, sweep_tmp
+from kbr.curate.assemble import assemble
+from kbr.curate.assemble import write as write_index
+from kbr.curate.config import CurateConfig
+from kbr.curate.download.cookies import sweep_cookie_copies
+from kbr.curate.download.fetch import DownloadTask, fetch_video, invalidate
+from kbr.curate.download.limiter import Limits
+from kbr.curate.executor import STAGES, Executor, ExecutorError, LocalExecutor, RayOptions, StageResult, T, console
+from kbr.curate.frames import DONE, FAILED, FrameTask, extract_video, params_options, verify
+from kbr.curate.index import index_dir
+from kbr.curate.intrinsics import colmap
+from kbr.curate.intrinsics.estimate import IntrinsicsTask, estimate_video, read_frames
+from kbr.curate.intrinsics.resolve import default_k
+from kbr.curate.manifest import ManifestRow
+from kbr.curate.ray_executor import RayExecutor
+from kbr.curate.report import stats, write_report
+from kbr.curate.shots.detect import detect_video
+from kbr.curate.state import plans
+from kbr.curate.status import IO_ERROR, OK, RERUN
+from kbr.curate.util import atomic_write_json, read_json, run_lock, sweep_tmp
 
 
 def run_pool(fn: Callable[[T], StageResult], tasks: Sequence[T], ex: Executor, label: str) -> list[StageResult]:

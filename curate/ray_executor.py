@@ -11,9 +11,19 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 
-from curate.download.limiter import DownloadLimiter, Limits
-from curate.executor import STAGE_RESOURCES, ExecutorError, GiB, RayOptions, Resources, T, console, lost_row, raised_row
-from curate.status import StageResult
+from kbr.curate.download.limiter import DownloadLimiter, Limits
+from kbr.curate.executor import (
+    STAGE_RESOURCES,
+    ExecutorError,
+    GiB,
+    RayOptions,
+    Resources,
+    T,
+    console,
+    lost_row,
+    raised_row,
+)
+from kbr.curate.status import StageResult
 
 
 def ray_request(want: Resources, largest: dict, gpu_usable: bool) -> tuple[dict, bool]:

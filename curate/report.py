@@ -10,8 +10,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from curate.index import SPLITS
-from curate.util import atomic_write_json
+from kbr.curate.index import SPLITS
+from kbr.curate.util import atomic_write_json
 
 MAX_LISTED = 10  # failed rows and split warnings listed one per line in the summary; the rest are counted
 

@@ -28,9 +28,9 @@ from pathlib import Path
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from curate.manifest import SAFE_NAME
-from curate.sampling import exact
-from curate.util import atomic_write_bytes, atomic_write_json, read_json
+from kbr.curate.manifest import SAFE_NAME
+from kbr.curate.sampling import exact
+from kbr.curate.util import atomic_write_bytes, atomic_write_json, read_json
 
 MODES = ("train", "val")
 SEQ = re.compile(r"^\d{5}$")

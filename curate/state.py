@@ -8,13 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from curate.config import CurateConfig
-from curate.executor import console
-from curate.frames import FrameParams
-from curate.manifest import ManifestRow
-from curate.shots.decide import decide, kept_bounds, read_rejects, unknown_rejects
-from curate.status import OK
-from curate.util import read_json
+from kbr.curate.config import CurateConfig
+from kbr.curate.executor import console
+from kbr.curate.frames import FrameParams
+from kbr.curate.manifest import ManifestRow
+from kbr.curate.shots.decide import decide, kept_bounds, read_rejects, unknown_rejects
+from kbr.curate.status import OK
+from kbr.curate.util import read_json
 
 
 @dataclass

@@ -21,15 +21,15 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from PIL import Image
 
-from curate.assemble import build_index
-from curate.config import ConfigError, CurateConfig
-from curate.download.fetch import verified
-from curate.frames import DAMAGED, DONE, FrameParams, FrameTask, extract_video
-from curate.index import index_problem
-from curate.manifest import ManifestRow
-from curate.shots.detect import DetectParams, Thresholds
-from curate.status import OK
-from curate.util import atomic_write_json, read_json, run_lock
+from kbr.curate.assemble import build_index
+from kbr.curate.config import ConfigError, CurateConfig
+from kbr.curate.download.fetch import verified
+from kbr.curate.frames import DAMAGED, DONE, FrameParams, FrameTask, extract_video
+from kbr.curate.index import index_problem
+from kbr.curate.manifest import ManifestRow
+from kbr.curate.shots.detect import DetectParams, Thresholds
+from kbr.curate.status import OK
+from kbr.curate.util import atomic_write_json, read_json, run_lock
 
 
 class VerifyError(ValueError):
@@ -156,7 +156,7 @@ def verify_dataset(data_dir: Path, repair: bool = False, jobs: int = 2) -> dict:
 
 def run(data_dir: Path, repair: bool = False, jobs: int = 2) -> tuple[list[str], int]:
     """`verify_dataset` for the CLI: the lines to print and the exit status (0 good, 1 damage left, 2 refused)."""
-    from curate.util import LockError
+    from kbr.curate.util import LockError
 
     try:
         report = verify_dataset(data_dir, repair=repair, jobs=jobs)

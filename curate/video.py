@@ -35,7 +35,7 @@ from pathlib import Path
 
 import av
 
-from curate.sampling import Tick
+from kbr.curate.sampling import Tick
 
 
 class VideoError(RuntimeError):

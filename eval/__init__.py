@@ -13,6 +13,6 @@ Modules (each keeps its heavy imports inside its functions, so ``import eval.met
 - ``eval.datasets``: converters from each benchmark's official layout to a targets NPZ.
 - ``eval.demo``: a self-contained demo with exact synthetic depth.
 - ``eval.synth``: rendered scenes with exact ground truth (clips, room, corridor, planes) for the demo, the tests
-  and the benchmarks; ``python -m eval.synth`` writes the demo's inputs.
+  and the benchmarks; ``python -m kbr.eval.synth`` writes the demo's inputs.
 - ``eval.cli``: ``kbr eval`` (typer).
 """

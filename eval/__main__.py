@@ -1,3 +1,3 @@
-from eval.cli import app
+from kbr.eval.cli import app
 
 app()

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from eval.geometry import to_inv
+from kbr.eval.geometry import to_inv
 
 
 class DegenerateAlignment(ValueError):

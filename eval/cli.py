@@ -11,9 +11,9 @@ from typing import Annotated
 
 import typer
 
-from eval.metrics import CLOUD_MAX_POINTS
-from eval.protocol import DEFAULT_PROTOCOL
-from eval.runner import run_predict, run_score
+from kbr.eval.metrics import CLOUD_MAX_POINTS
+from kbr.eval.protocol import DEFAULT_PROTOCOL
+from kbr.eval.runner import run_predict, run_score
 
 app = typer.Typer(help="Score depth models zero-shot: convert -> predict -> score -> table.", no_args_is_help=True,
                   add_completion=False)
@@ -129,7 +129,7 @@ def score_cmd(
 
     Progress, with the estimated time left, goes to stderr (plain lines when stderr is not a terminal).
     """
-    from eval.score import EvalWarning
+    from kbr.eval.score import EvalWarning
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", EvalWarning)
@@ -170,10 +170,10 @@ def table_cmd(
     = None,
 ) -> None:
     """Build the KBR-style table: AbsRel and F-Score (or delta<1.25) per dataset, mean rank, improvement."""
-    from eval.align import parse_align
-    from eval.published import published_models, resolve_models
-    from eval.render import write_table
-    from eval.table import build_table, load_results, parse_source, resolve_datasets
+    from kbr.eval.align import parse_align
+    from kbr.eval.published import published_models, resolve_models
+    from kbr.eval.render import write_table
+    from kbr.eval.table import build_table, load_results, parse_source, resolve_datasets
 
     error = None
     with warnings.catch_warnings(record=True) as caught:  # shown after the table is built, or before its error
@@ -225,7 +225,7 @@ def convert_cmd(
 
     SRC is the folder the dataset's official archives unpack to. docs/datasets.md shows each dataset's folder tree, which files are read, the split files and the --opt options.
     """  # noqa: E501 (one line: rich rewraps a docstring's lines but keeps its breaks)
-    from eval.datasets import MissingDataset, convert
+    from kbr.eval.datasets import MissingDataset, convert
 
     options = {}
     for item in opt or []:
@@ -259,8 +259,8 @@ def suite_cmd(
     protocol: Protocol = DEFAULT_PROTOCOL,
 ) -> None:
     """Predict -> score for every targets NPZ in TARGETS_DIR into OUT/<dataset>.json (tables: `kbr eval table`)."""
-    from eval.protocol import check_protocol
-    from eval.score import EvalWarning
+    from kbr.eval.protocol import check_protocol
+    from kbr.eval.score import EvalWarning
 
     try:
         check_protocol(protocol)

@@ -1,4 +1,4 @@
-"""A self-contained evaluation demo with exact ground truth: ``python -m eval.demo OUT [--index FRAMES]``.
+"""A self-contained evaluation demo with exact ground truth: ``python -m kbr.eval.demo OUT [--index FRAMES]``.
 
 It renders frames of a textured scene made of planes (``eval.synth.planes``: a ground plane, a back wall and a
 fronto-parallel board) seen by a pinhole camera with known K, so every pixel's depth is exact. Then:
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.synth.planes import HORIZON, render_scene
+from kbr.eval.synth.planes import HORIZON, render_scene
 
 
 def save_scripted(module, path: Path) -> Path:
@@ -101,11 +101,11 @@ def run(out: Path, n: int = 6, hw: tuple[int, int] = (96, 320), index: Path | No
     """Run the whole demo into ``out``; returns the written table paths."""
     from PIL import Image
 
-    from eval.predict import save_preds, write_viz
-    from eval.render import write_table
-    from eval.runner import run_predict, run_score
-    from eval.table import build_table, load_results
-    from eval.targets import save_targets
+    from kbr.eval.predict import save_preds, write_viz
+    from kbr.eval.render import write_table
+    from kbr.eval.runner import run_predict, run_score
+    from kbr.eval.table import build_table, load_results
+    from kbr.eval.targets import save_targets
 
     out = Path(out)
     images, depth, K = render_scene(n, hw)
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     Args:
         argv: arguments without the program name (default: ``sys.argv[1:]``).
     """
-    ap = argparse.ArgumentParser(prog="python -m eval.demo", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m kbr.eval.demo", description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path, help="output folder")
     ap.add_argument("--frames", type=int, default=6, help="rendered frames")
     ap.add_argument("--index", type=Path, default=None, help="a curated frames.parquet: visualise its val frames")

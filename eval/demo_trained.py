@@ -1,6 +1,6 @@
 """The demo's last act: score the model the demo just trained, beside references, on exact depth.
 
-``python -m eval.demo_trained OUT --data demo/data/corridor --run demo/runs/tiny`` takes the held-out
+``python -m kbr.eval.demo_trained OUT --data demo/data/corridor --run demo/runs/tiny`` takes the held-out
 (``split == val``) frames of the curated corridor (``eval.synth.corridor``, rendered with the default
 ``Corridor``: grid frame k is source frame k), renders their exact depth and writes a targets NPZ like any
 benchmark converter. Then, through the same library calls as ``kbr eval predict|score|table``:
@@ -36,7 +36,7 @@ def build_corridor_prior(path: Path) -> Path:
     """Script and save ``row_prior``: (B, 3, H, W) -> (B, 1, H, W), disparity ``0.05 + |row - 0.5|``."""
     import torch
 
-    from eval.demo import save_scripted
+    from kbr.eval.demo import save_scripted
 
     class CorridorPrior(torch.nn.Module):
         def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -50,7 +50,7 @@ def build_corridor_prior(path: Path) -> Path:
 
 def held_out(data: Path) -> tuple[list[Path], list[int]]:
     """(image paths, source frame numbers) of the ``split == val`` frames of a curated dataset folder."""
-    from eval.demo import held_out_rows
+    from kbr.eval.demo import held_out_rows
 
     index = Path(data) / "index" / "frames.parquet"
     if not index.is_file():
@@ -65,7 +65,7 @@ def panel(path: Path, images: list[Path], depth: np.ndarray, pred: np.ndarray, n
     """Write ``input | ground truth | prediction`` rows (disparity colourised, each map on its own range)."""
     from PIL import Image
 
-    from eval.viz import colourise
+    from kbr.eval.viz import colourise
 
     picks = np.linspace(0, len(images) - 1, min(n, len(images))).round().astype(int)
     rows = []
@@ -98,13 +98,13 @@ def run(out: Path, data: Path, run_dir: Path, device: str = "cpu") -> dict:
 
     import yaml
 
-    from eval.predict import load_preds, save_preds
-    from eval.render import write_table
-    from eval.runner import run_predict, run_score
-    from eval.score import EvalWarning
-    from eval.synth.corridor import Corridor, render_depth
-    from eval.table import build_table, load_results
-    from eval.targets import save_targets
+    from kbr.eval.predict import load_preds, save_preds
+    from kbr.eval.render import write_table
+    from kbr.eval.runner import run_predict, run_score
+    from kbr.eval.score import EvalWarning
+    from kbr.eval.synth.corridor import Corridor, render_depth
+    from kbr.eval.table import build_table, load_results
+    from kbr.eval.targets import save_targets
 
     out, run_dir = Path(out), Path(run_dir)
     ckpt = run_dir / "last.pt"
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
     """
     from rich.console import Console
 
-    ap = argparse.ArgumentParser(prog="python -m eval.demo_trained", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m kbr.eval.demo_trained", description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path, help="output folder")
     ap.add_argument("--data", type=Path, required=True, help="the curated corridor (<root>/corridor)")
     ap.add_argument("--run", type=Path, required=True, help="the kbr train fit output folder")

@@ -61,7 +61,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from eval.geometry import backproject
+from kbr.eval.geometry import backproject
 
 DEPTH_KEYS = ("abs_rel", "sq_rel", "sq_rel_eigen", "rmse", "log_rmse", "mae", "inv_rmse", "log_si",
               "delta_1.25", "delta_1.25^2", "delta_1.25^3")

@@ -98,8 +98,8 @@ def _register_train_loader() -> None:
     if any(loader.name == "kbr" for loader in LOADERS):
         return
     try:
-        from train.checkpoints import is_lightning_checkpoint
-        from train.export import is_kbr_checkpoint, load_depth_net, load_lightning_depth_net
+        from kbr.train.checkpoints import is_lightning_checkpoint
+        from kbr.train.export import is_kbr_checkpoint, load_depth_net, load_lightning_depth_net
     except ImportError:  # an eval-only install: TorchScript models still load
         return
     register_loader("lightning", is_lightning_checkpoint, load_lightning_depth_net, first=True)
@@ -249,7 +249,7 @@ def save_preds(path: Path, pred, **extra) -> Path:
     Returns:
         ``path``.
     """
-    from eval.targets import stack_padded
+    from kbr.eval.targets import stack_padded
 
     path = Path(path)
     if isinstance(pred, (list, tuple)):
@@ -276,7 +276,7 @@ def load_preds(path: Path) -> np.ndarray | list[np.ndarray]:
         FileNotFoundError: no such file.
         ValueError: not a predictions NPZ (one line naming the file and what is wrong).
     """
-    from eval.targets import read_npz_array
+    from kbr.eval.targets import read_npz_array
 
     path = Path(path)
     if not path.is_file():
@@ -312,7 +312,7 @@ def write_viz(folder: Path, images: Iterable, pred, names: Sequence[str] | None 
     """
     from PIL import Image
 
-    from eval.viz import colour_bar, colourise, disparity_range
+    from kbr.eval.viz import colour_bar, colourise, disparity_range
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

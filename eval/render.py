@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.metrics import HIGHER_IS_BETTER
-from eval.table import Table
+from kbr.eval.metrics import HIGHER_IS_BETTER
+from kbr.eval.table import Table
 
 LABELS = {"abs_rel": "AbsRel", "f_score_10": "F", "delta_1.25": "δ<1.25"}
 LATEX_LABELS = {"abs_rel": r"Rel$\downarrow$", "f_score_10": r"F$\uparrow$", "delta_1.25": r"$\delta_{1.25}\uparrow$"}

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.metrics import CLOUD_MAX_POINTS
+from kbr.eval.metrics import CLOUD_MAX_POINTS
 
 LOG_EVERY_S = 30.0  # off a terminal, a progress line at most this often (plus the first and the last update)
 
@@ -58,8 +58,8 @@ def _progress(total: int, desc: str, unit: str = "images"):
 
 def _inputs(input_: Path):
     """(sources, names, targets or None) for a folder of images or a targets NPZ."""
-    from eval.predict import list_images
-    from eval.targets import load_targets
+    from kbr.eval.predict import list_images
+    from kbr.eval.targets import load_targets
 
     if input_.is_dir():
         files = list_images(input_)
@@ -117,8 +117,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         FileNotFoundError: a missing model or input.
         ValueError: an input that is neither a folder nor a targets NPZ with images.
     """
-    from eval.predict import load_model, predict, save_preds, write_viz
-    from eval.sizes import default_sizes, trained_size
+    from kbr.eval.predict import load_model, predict, save_preds, write_viz
+    from kbr.eval.sizes import default_sizes, trained_size
 
     device = resolve_device(device)
     sources, names, targets = _inputs(input_)
@@ -178,11 +178,11 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
         ValueError: malformed inputs or options, targets converted under the other protocol, or no image with a
             valid pixel (``eval.score.NothingScored``: the message names the predictions file).
     """
-    from eval.align import parse_align
-    from eval.predict import load_preds
-    from eval.protocol import check_protocol
-    from eval.score import NothingScored, ScoreConfig, score
-    from eval.targets import load_targets
+    from kbr.eval.align import parse_align
+    from kbr.eval.predict import load_preds
+    from kbr.eval.protocol import check_protocol
+    from kbr.eval.score import NothingScored, ScoreConfig, score
+    from kbr.eval.targets import load_targets
 
     check_protocol(protocol)
     t = load_targets(targets)

@@ -17,12 +17,12 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from eval.align import DegenerateAlignment, align, nearly_constant, parse_align
-from eval.edges import edge_metrics
-from eval.geometry import crop_mask
-from eval.metrics import CLOUD_MAX_POINTS, UNITS, cloud_stride, depth_metrics, pointcloud_metrics
-from eval.protocol import DEFAULT_PROTOCOL, check_protocol
-from eval.targets import Targets
+from kbr.eval.align import DegenerateAlignment, align, nearly_constant, parse_align
+from kbr.eval.edges import edge_metrics
+from kbr.eval.geometry import crop_mask
+from kbr.eval.metrics import CLOUD_MAX_POINTS, UNITS, cloud_stride, depth_metrics, pointcloud_metrics
+from kbr.eval.protocol import DEFAULT_PROTOCOL, check_protocol
+from kbr.eval.targets import Targets
 
 FALLBACKS = ("zero", "median")
 PROTOCOL_CLOUD_STRIDE = {"kbr": 2, "corrected": 1}  # kbr: the authors query every second point

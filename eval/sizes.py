@@ -48,8 +48,8 @@ def image_hw(src) -> tuple[int, int]:
 def trained_size(path: Path) -> tuple[int, int] | None:
     """The network size (h, w) a ``kbr train`` checkpoint was trained at (its config's ``data.size``), else None."""
     try:
-        from train.checkpoints import load_checkpoint
-        from train.export import is_kbr_checkpoint
+        from kbr.train.checkpoints import load_checkpoint
+        from kbr.train.export import is_kbr_checkpoint
     except ImportError:
         return None
     if not is_kbr_checkpoint(path):
@@ -75,7 +75,7 @@ def default_sizes(sources: Sequence, spec_size: tuple[int, int] | None = None,
     Returns:
         One (h, w) per source.
     """
-    from eval.targets import default_size
+    from kbr.eval.targets import default_size
 
     if spec_size is not None:
         hw = default_size(*spec_size, width=trained[1]) if trained and trained[1] != spec_size[1] else spec_size

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.metrics import HIGHER_IS_BETTER
-from eval.protocol import DEFAULT_PROTOCOL, check_protocol
-from eval.published import (
+from kbr.eval.metrics import HIGHER_IS_BETTER
+from kbr.eval.protocol import DEFAULT_PROTOCOL, check_protocol
+from kbr.eval.published import (
     PUBLISHED_DATASETS,
     PUBLISHED_FILE,
     eigen_set_to_benchmark_units,
@@ -37,7 +37,7 @@ from eval.published import (
     published_ckpt,
     published_metrics,
 )
-from eval.targets import DATASETS, HEADLINE, canonical_dataset
+from kbr.eval.targets import DATASETS, HEADLINE, canonical_dataset
 
 
 @dataclass

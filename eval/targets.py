@@ -170,7 +170,7 @@ def save_targets(path: Path, depth, K, edge=None, images=None, shape=None, datas
     if dataset:
         arrays["dataset"] = np.array(dataset)
     if protocol:
-        from eval.protocol import check_protocol
+        from kbr.eval.protocol import check_protocol
 
         arrays["protocol"] = np.array(check_protocol(protocol))
     if images is not None:
@@ -210,7 +210,7 @@ def promote_K(K: np.ndarray, n: int, name: str = "targets") -> np.ndarray:
     Raises:
         ValueError: any other shape (one line naming ``name`` and the field ``K``).
     """
-    from eval.geometry import pad_K
+    from kbr.eval.geometry import pad_K
 
     K = np.asarray(K)
     if K.shape in ((3, 3), (4, 4)):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from eval.synth.clips import render_video
+from kbr.eval.synth.clips import render_video
 from tests.helpers import Server
 
 

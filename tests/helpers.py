@@ -96,7 +96,7 @@ class Server:
 def curate(*args: str) -> object:
     from typer.testing import CliRunner
 
-    from curate.cli import app
+    from kbr.curate.cli import app
 
     return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
 
@@ -190,8 +190,8 @@ def make_dataset(root: Path, name: str, *, videos: int = 2, segments: int = 2, p
     """
     import pyarrow as pa
 
-    from curate.index import FRAMES, write_table
-    from eval.synth.clips import texture
+    from kbr.curate.index import FRAMES, write_table
+    from kbr.eval.synth.clips import texture
 
     w, h = size
     rows = []
@@ -217,7 +217,7 @@ def make_dataset(root: Path, name: str, *, videos: int = 2, segments: int = 2, p
 
 def tiny_cfg(**over):
     """The ``tiny`` config shrunk for unit tests: batch 2, 8 images an epoch, no workers."""
-    from train.config import load_config
+    from kbr.train.config import load_config
 
     sets = ["data.batch_size=2", "data.workers=0", "data.size=[48, 64]", "data.n_per_epoch={default: 8}",
             "data.val_batches=1", "train.ckpt_every=2", "train.log_every=1", "optim.warmup_steps=2"]

@@ -12,13 +12,13 @@ def run(code: str) -> subprocess.CompletedProcess:
 
 
 def test_groups_are_mounted():
-    res = run("import sys; sys.argv = ['kbr', '--help']; import kbr; kbr.main()")
+    res = run("import sys; sys.argv = ['kbr', '--help']; import kbr.cli; kbr.cli.main()")
     assert res.returncode == 0 and all(g in res.stdout for g in ("curate", "train", "eval"))
 
 
 def test_curate_works_without_torch_and_train_says_what_to_install():
     hide = "import sys; sys.modules['torch'] = None; sys.modules['timm'] = None; sys.modules['kornia'] = None; "
-    res = run(hide + "sys.argv = ['kbr', 'curate', 'validate', 'manifests/slowtv.csv']; import kbr; kbr.main()")
+    res = run(hide + "sys.argv = ['kbr', 'curate', 'validate', 'manifests/slowtv.csv']; import kbr.cli; kbr.cli.main()")
     assert res.returncode == 0, res.stderr
     assert "40 rows ok" in res.stdout
 
@@ -27,11 +27,11 @@ def test_a_group_without_its_extra_explains_itself():
     import typer
     from typer.testing import CliRunner
 
-    import kbr
+    import kbr.cli
 
     app = typer.Typer()
     app.command("train", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(
-        kbr._missing("train", "torch"))
+        kbr.cli._missing("train", "torch"))
     app.command("other")(lambda: None)  # two commands, so `train` is a sub-command as under `kbr`
     res = CliRunner().invoke(app, ["train", "fit", "--config", "tiny"])
     assert res.exit_code == 2

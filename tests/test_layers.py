@@ -2,10 +2,13 @@
 
 The rule (docs/architecture.md):
 
-- ``curate`` imports nothing of ours;
-- ``train`` imports only ``curate.index`` of ours;
-- ``eval`` imports ``train`` and ``curate.index``;
-- a CLI module (``<pkg>.cli``, ``<pkg>.__main__``, ``kbr``) imports libraries, never the reverse.
+- ``kbr.curate`` imports nothing of ours;
+- ``kbr.train`` imports only ``kbr.curate.index`` of ours;
+- ``kbr.eval`` imports ``kbr.train`` and ``kbr.curate.index``;
+- a CLI module (``<pkg>.cli``, ``<pkg>.__main__``, ``kbr.cli``) imports libraries, never the reverse;
+- nothing of ours (the packages, ``tests/``, ``bench/``) imports a top-level ``curate``, ``train`` or ``eval``: the
+  folders install as ``kbr.curate``, ``kbr.train`` and ``kbr.eval`` (pyproject.toml), and a bare ``import train``
+  only works by accident from the repository root, where it would also pick up a user's own ``train.py``.
 
 No Python file of ours is over ``MAX_LINES`` lines (the house rule, docs/architecture.md): a file that grows past
 it is split by job.
@@ -22,29 +25,39 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("curate", "train", "eval")
+PACKAGES = ("curate", "train", "eval")  # folders at the root, installed as kbr.<folder>
 MAX_LINES = 400
-LINE_LIMITED = (*PACKAGES, "tests", "bench")  # folders whose .py files the line limit covers (and kbr.py)
+LINE_LIMITED = (*PACKAGES, "kbr", "tests", "bench")  # folders whose .py files the line limit covers
 ALLOWED = {  # package -> packages (or single modules) of ours its library modules may import
-    "curate": {"curate"},
-    "train": {"train", "curate.index"},
-    "eval": {"eval", "train", "curate.index"},
+    "kbr": set(),
+    "kbr.curate": {"kbr.curate"},
+    "kbr.train": {"kbr.train", "kbr.curate.index"},
+    "kbr.eval": {"kbr.eval", "kbr.train", "kbr.curate.index"},
 }
 
 
 def module_name(root: Path, path: Path) -> str:
-    """``curate/shots/detect.py`` -> ``curate.shots.detect``; ``pkg/__init__.py`` -> ``pkg``."""
+    """``curate/shots/detect.py`` -> ``kbr.curate.shots.detect`` (installed name); ``pkg/__init__.py`` -> ``pkg``."""
     parts = list(path.relative_to(root).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
+    if parts[0] in PACKAGES:
+        parts.insert(0, "kbr")
     return ".".join(parts)
 
 
 def collect_modules(root: Path) -> dict[str, Path]:
-    """Every module of ours under `root`: the three packages and the ``kbr`` entry point."""
-    out = {module_name(root, p): p for pkg in PACKAGES for p in sorted((root / pkg).rglob("*.py"))}
-    if (root / "kbr.py").is_file():
-        out["kbr"] = root / "kbr.py"
+    """Every module of ours under `root`: the three packages and the ``kbr`` package (the entry point)."""
+    return {module_name(root, p): p for pkg in (*PACKAGES, "kbr") for p in sorted((root / pkg).rglob("*.py"))}
+
+
+def bare_imports(path: Path) -> list[tuple[str, int]]:
+    """``(name, line)`` for every absolute import of a top-level ``curate``, ``train`` or ``eval`` in `path`."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+            [node.module] if isinstance(node, ast.ImportFrom) and not node.level and node.module else [])
+        out += [(n, node.lineno) for n in names if n.split(".")[0] in PACKAGES]
     return out
 
 
@@ -83,27 +96,37 @@ def imports_of(mod: str, path: Path, modules: dict[str, Path]) -> list[tuple[str
 
 
 def is_cli(mod: str) -> bool:
-    """CLI modules: ``kbr``, ``<pkg>.cli`` and ``<pkg>.__main__``."""
-    return mod == "kbr" or mod.split(".")[-1] in ("cli", "__main__")
+    """CLI modules: ``kbr.cli``, ``kbr.__main__``, ``<pkg>.cli`` and ``<pkg>.__main__``."""
+    return mod.split(".")[-1] in ("cli", "__main__")
+
+
+def package_of(mod: str) -> str:
+    """``kbr.curate.shots.detect`` -> ``kbr.curate``; ``kbr.cli`` and ``kbr`` -> ``kbr``."""
+    parts = mod.split(".")
+    return ".".join(parts[:2]) if len(parts) > 1 and parts[1] in PACKAGES else "kbr"
 
 
 def _allowed(src: str, dst: str) -> bool:
-    if src == "kbr":
+    if src in ("kbr.cli", "kbr.__main__"):
         return is_cli(dst)
-    pkg = src.split(".")[0]
+    pkg = package_of(src)
     if is_cli(dst):  # only a package's own entry points may import its CLI
-        return is_cli(src) and dst.split(".")[0] == pkg
+        return is_cli(src) and package_of(dst) == pkg
     return any(dst == a or dst.startswith(a + ".") for a in ALLOWED[pkg])
 
 
 def violations(root: Path) -> list[str]:
-    """Wrong-way imports, one line each: ``file:line: src imports dst``."""
+    """Wrong-way imports, one line each: ``file:line: src imports dst``; and every bare top-level import."""
     modules = collect_modules(root)
     out = []
     for mod, path in modules.items():
         for dst, line in imports_of(mod, path, modules):
             if not _allowed(mod, dst):
                 out.append(f"{path.relative_to(root)}:{line}: {mod} imports {dst}")
+    scripts = [p for d in ("tests", "bench") for p in sorted((root / d).rglob("*.py"))]
+    for path in [*modules.values(), *scripts]:
+        for name, line in bare_imports(path):
+            out.append(f"{path.relative_to(root)}:{line}: imports top-level {name} (installed as kbr.{name})")
     return out
 
 
@@ -146,7 +169,7 @@ def cycles(root: Path) -> list[list[str]]:
 
 def long_files(root: Path, limit: int = MAX_LINES) -> list[str]:
     """``path: N lines`` for every Python file of ours over ``limit`` lines."""
-    paths = [p for d in LINE_LIMITED for p in sorted((root / d).rglob("*.py"))] + [root / "kbr.py"]
+    paths = [p for d in LINE_LIMITED for p in sorted((root / d).rglob("*.py"))]
     out = []
     for p in paths:
         if p.is_file() and (n := len(p.read_text().splitlines())) > limit:
@@ -176,14 +199,14 @@ def test_no_import_cycles():
 
 def test_every_package_is_seen():
     modules = collect_modules(REPO)
-    for name in ("curate.index", "curate.pipeline", "train.trainer", "eval.score", "kbr"):
+    for name in ("kbr.curate.index", "kbr.curate.pipeline", "kbr.train.trainer", "kbr.eval.score", "kbr.cli"):
         assert name in modules
     edges = {d for m, p in modules.items() for d, _ in imports_of(m, p, modules)}
-    assert "curate.index" in edges and "train.export" in edges  # train and eval do use what they may
+    assert "kbr.curate.index" in edges and "kbr.train.export" in edges  # train and eval do use what they may
 
 
 def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
-    for name in ("curate/__init__.py", "train/__init__.py", "eval/__init__.py", *files):
+    for name in ("kbr/__init__.py", "curate/__init__.py", "train/__init__.py", "eval/__init__.py", *files):
         path = tmp_path / name
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(files.get(name, ""))
@@ -191,13 +214,18 @@ def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
 
 
 @pytest.mark.parametrize("files, expected", [
-    ({"train/export.py": "def f():\n    from eval.predict import register\n", "eval/predict.py": ""},
-     "train/export.py:2: train.export imports eval.predict"),
-    ({"curate/frames.py": "import train.data\n", "train/data.py": ""}, "curate.frames imports train.data"),
-    ({"train/data.py": "from curate.pipeline import run\n", "curate/pipeline.py": ""},
-     "train.data imports curate.pipeline"),
-    ({"eval/demo.py": "from eval.cli import run_predict\n", "eval/cli.py": ""}, "eval.demo imports eval.cli"),
-    ({"curate/executor.py": "from . import cli\n", "curate/cli.py": ""}, "curate.executor imports curate.cli"),
+    ({"train/export.py": "def f():\n    from kbr.eval.predict import register\n", "eval/predict.py": ""},
+     "train/export.py:2: kbr.train.export imports kbr.eval.predict"),
+    ({"curate/frames.py": "import kbr.train.data\n", "train/data.py": ""},
+     "kbr.curate.frames imports kbr.train.data"),
+    ({"train/data.py": "from kbr.curate.pipeline import run\n", "curate/pipeline.py": ""},
+     "kbr.train.data imports kbr.curate.pipeline"),
+    ({"eval/demo.py": "from kbr.eval.cli import run_predict\n", "eval/cli.py": ""},
+     "kbr.eval.demo imports kbr.eval.cli"),
+    ({"curate/executor.py": "from . import cli\n", "curate/cli.py": ""}, "kbr.curate.executor imports kbr.curate.cli"),
+    ({"eval/score.py": "from train.export import load_depth_net\n", "train/export.py": ""},
+     "eval/score.py:1: imports top-level train.export (installed as kbr.train.export)"),
+    ({"tests/test_x.py": "import curate.index as index\n"}, "tests/test_x.py:1: imports top-level curate.index"),
 ])
 def test_the_checker_catches_a_wrong_way_import(tmp_path, files, expected):
     bad = violations(_tree(tmp_path, files))
@@ -207,12 +235,12 @@ def test_the_checker_catches_a_wrong_way_import(tmp_path, files, expected):
 def test_the_checker_catches_a_lazy_cycle(tmp_path):
     root = _tree(tmp_path, {
         "curate/intrinsics/__init__.py": "",
-        "curate/intrinsics/plan.py": "from curate.intrinsics.camera import NAMES\n",
+        "curate/intrinsics/plan.py": "from kbr.curate.intrinsics.camera import NAMES\n",
         "curate/intrinsics/camera.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
-                                       "    from curate.intrinsics.plan import Params\n",
+                                       "    from kbr.curate.intrinsics.plan import Params\n",
         "curate/index.py": "",
-        "train/data.py": "from curate.index import FRAMES\n",
-        "eval/predict.py": "def load():\n    from train.data import x\n",
+        "train/data.py": "from kbr.curate.index import FRAMES\n",
+        "eval/predict.py": "def load():\n    from kbr.train.data import x\n",
     })
-    assert cycles(root) == [["curate.intrinsics.camera", "curate.intrinsics.plan"]]
+    assert cycles(root) == [["kbr.curate.intrinsics.camera", "kbr.curate.intrinsics.plan"]]
     assert violations(root) == []

@@ -1,5 +1,5 @@
-"""``python -m train``: the same commands as ``kbr train``."""
+"""``python -m kbr.train``: the same commands as ``kbr train``."""
 
-from train.cli import app
+from kbr.train.cli import app
 
 app()

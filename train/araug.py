@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from train.config import AugConfig
-from train.geometry import crop_intrinsics, scale_intrinsics
+from kbr.train.config import AugConfig
+from kbr.train.geometry import crop_intrinsics, scale_intrinsics
 
 # (w, h): 5 portrait, 1 square and 10 landscape ratios of KBR's AR-Aug.
 AR_RATIOS: tuple[tuple[int, int], ...] = (

@@ -16,8 +16,8 @@ import torch
 from kornia.augmentation import ColorJiggle
 from kornia.enhance import adjust_contrast_with_mean_subtraction, adjust_saturation, equalize, sharpness
 
-from train.checks import check_shape
-from train.config import AugConfig
+from kbr.train.checks import check_shape
+from kbr.train.config import AugConfig
 
 RANDAUG_OPS = ("identity", "autocontrast", "equalize", "sharpness", "brightness", "color", "contrast")
 FILL_MODES = ("white", "black", "grey", "colour", "noise")

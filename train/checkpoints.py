@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from train.config import DepthConfig, parse_config
-from train.models.encoders import IMAGENET_MEAN, IMAGENET_STD
+from kbr.train.config import DepthConfig, parse_config
+from kbr.train.models.encoders import IMAGENET_MEAN, IMAGENET_STD
 
 DEPTH_PREFIX = "nets.depth."
 N_LEVELS = 5  # the authors' monodepth decoder: levels i = 4..0
@@ -209,7 +209,7 @@ def build_lightning_depth_net(ck: dict, path: str | Path = "checkpoint"):
     Raises:
         ValueError: an unsupported net, or weights that do not fit the rebuilt net (the error names the keys).
     """
-    from train.models.factory import build_depth_net
+    from kbr.train.models.factory import build_depth_net
 
     if not isinstance(ck, dict) or "state_dict" not in ck:
         raise ValueError(f"{path}: not a Lightning checkpoint (no state_dict)")

@@ -51,8 +51,8 @@ def fit(
                                                              "model.*.pretrained)")] = None,
 ) -> None:
     """Train: writes OUT/{config.yaml, log.jsonl, last.pt, best.pt}."""
-    from train.config import ConfigError, load_config
-    from train.data import DataError
+    from kbr.train.config import ConfigError, load_config
+    from kbr.train.data import DataError
 
     if device not in ("cpu", "cuda", "auto"):
         raise _fail(f"--device {device!r}: choose cpu, cuda or auto")
@@ -75,8 +75,8 @@ def fit(
 
         if not torch.cuda.is_available():
             raise _fail("--device cuda: no CUDA device")
-    from train.distributed import cleanup, is_main_process
-    from train.trainer import fit as run_fit
+    from kbr.train.distributed import cleanup, is_main_process
+    from kbr.train.trainer import fit as run_fit
 
     try:
         summary = run_fit(cfg, data, out, device=device, max_steps=max_steps, resume=not no_resume,
@@ -118,7 +118,7 @@ def _summary(s: dict, out: Path) -> None:
 @app.command("configs")
 def configs() -> None:
     """List the bundled configs."""
-    from train.config import list_configs
+    from kbr.train.config import list_configs
 
     for name in list_configs():
         typer.echo(name)
@@ -134,8 +134,8 @@ def show_batch(
     set_: Annotated[list[str] | None, Opt("--set", help="override a config value: KEY=VALUE (repeatable)")] = None,
 ) -> None:
     """Show the first training samples of a run: OUT/batch.png (stored frame + crop, network views), OUT/batch.json."""
-    from train.config import ConfigError, load_config
-    from train.data import DataError
+    from kbr.train.config import ConfigError, load_config
+    from kbr.train.data import DataError
 
     overrides = list(set_ or []) + ([f"seed={seed}"] if seed is not None else [])
     try:
@@ -145,7 +145,7 @@ def show_batch(
     for d in data:
         if not (d / "index" / "frames.parquet").is_file():
             raise _fail(f"--data {d}: no index/frames.parquet (pass DIR/<dataset> of a curated dataset)")
-    from train.show_batch import show_batch as run_show
+    from kbr.train.show_batch import show_batch as run_show
 
     try:
         records = run_show(cfg, data, out, n=n)

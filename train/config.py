@@ -21,7 +21,7 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
-from train.sections import (  # noqa: F401  (the sections are part of this module's interface)
+from kbr.train.sections import (  # noqa: F401  (the sections are part of this module's interface)
     AugConfig,
     Config,
     DataConfig,

@@ -25,10 +25,10 @@ import pyarrow.parquet as pq
 import torch
 from PIL import Image
 
-from curate.index import index_problem
-from train.araug import ARPlan, ar_plan, box_intrinsics, plan_box
-from train.augment import AugConfig, batch_fill, photometric, photometric_plan
-from train.geometry import flip_intrinsics, scale_intrinsics
+from kbr.curate.index import index_problem
+from kbr.train.araug import ARPlan, ar_plan, box_intrinsics, plan_box
+from kbr.train.augment import AugConfig, batch_fill, photometric, photometric_plan
+from kbr.train.geometry import flip_intrinsics, scale_intrinsics
 
 # KBR's support-gap ranges: handheld video U{1..5}, CribsTV U{1..3}, driving k = 1.
 K_MAX = {"driving": 1, "cribstv": 3, "default": 5}

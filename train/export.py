@@ -46,7 +46,7 @@ class DisparityModel(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Full-resolution scaled disparity of images ``x`` (B, 3, H, W) in [0, 1]: (B, 1, H, W)."""
-        from train.models.depth import disp_to_depth
+        from kbr.train.models.depth import disp_to_depth
 
         disp = self.depth_net(x)[0]
         return disp_to_depth(disp, self.depth_net.min_depth, self.depth_net.max_depth)[0]
@@ -65,9 +65,9 @@ def load_depth_net(path: str | Path, device: str = "cpu") -> DisparityModel:
     Raises:
         ValueError: not a ``train`` checkpoint.
     """
-    from train.checkpoints import load_checkpoint, load_depth_state
-    from train.config import parse_config
-    from train.models.factory import build_depth_net
+    from kbr.train.checkpoints import load_checkpoint, load_depth_state
+    from kbr.train.config import parse_config
+    from kbr.train.models.factory import build_depth_net
 
     ck = load_checkpoint(path)
     if not isinstance(ck, dict) or "kbr_format" not in ck:
@@ -94,7 +94,7 @@ def load_lightning_depth_net(path: str | Path, device: str = "cpu") -> Disparity
     Raises:
         ValueError: not a usable Lightning checkpoint (see ``train.checkpoints.build_lightning_depth_net``).
     """
-    from train.checkpoints import build_lightning_depth_net, load_checkpoint
+    from kbr.train.checkpoints import build_lightning_depth_net, load_checkpoint
 
     net, _ = build_lightning_depth_net(load_checkpoint(path), path)
     return DisparityModel(net).to(device).eval()

@@ -14,7 +14,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from kornia.geometry.depth import depth_to_3d_v2
 from kornia.geometry.linalg import transform_points
 
-from train.checks import check_shape
+from kbr.train.checks import check_shape
 
 
 def pose_vec_to_mat(axis_angle: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:

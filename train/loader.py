@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from train.config import AugConfig, Config
-from train.data import DataError, DatasetSpec, SupportDataset, lookup
-from train.interrupt import ignore_signals
+from kbr.train.config import AugConfig, Config
+from kbr.train.data import DataError, DatasetSpec, SupportDataset, lookup
+from kbr.train.interrupt import ignore_signals
 
 
 class MixedDataset(torch.utils.data.Dataset):

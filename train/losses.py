@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from kornia.filters import filter2d, get_gaussian_kernel2d
 
-from train.checks import check_shape
+from kbr.train.checks import check_shape
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor, window: int = 3, kernel: str = "box", c1: float = 0.01**2,

@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from train.checks import check_shape
-from train.models.depth import disp_to_depth
+from kbr.train.checks import check_shape
+from kbr.train.models.depth import disp_to_depth
 
 MIN_SPREAD = 0.01
 MAX_MASKED = 0.8

@@ -13,12 +13,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from train.config import DepthConfig, LossConfig, ModelConfig, PoseConfig
-from train.geometry import invert_pose, warp
-from train.losses import min_reprojection, photometric_error, resize_like, smoothness
-from train.models.depth import disp_to_depth
-from train.models.factory import build_depth_net, build_pose_net
-from train.sections import default_of
+from kbr.train.config import DepthConfig, LossConfig, ModelConfig, PoseConfig
+from kbr.train.geometry import invert_pose, warp
+from kbr.train.losses import min_reprojection, photometric_error, resize_like, smoothness
+from kbr.train.models.depth import disp_to_depth
+from kbr.train.models.factory import build_depth_net, build_pose_net
+from kbr.train.sections import default_of
 
 
 def compute_loss(depth_net: nn.Module, pose_net: nn.Module, imgs: torch.Tensor, aug: torch.Tensor,

@@ -11,8 +11,8 @@ from collections.abc import Callable, Sequence
 
 import torch.nn as nn
 
-from train.config import Config, OptimConfig
-from train.data import DatasetSpec, lookup, lookup_key
+from kbr.train.config import Config, OptimConfig
+from kbr.train.data import DatasetSpec, lookup, lookup_key
 
 
 def lr_lambda(warmup: int, total: int, drop_at: int, gamma: float, steps_per_epoch: int = 1,

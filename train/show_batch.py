@@ -22,9 +22,9 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from train.config import Config
-from train.data import SupportDataset, load_image
-from train.loader import MixedBatchSampler, MixedDataset, build_datasets
+from kbr.train.config import Config
+from kbr.train.data import SupportDataset, load_image
+from kbr.train.loader import MixedBatchSampler, MixedDataset, build_datasets
 
 TILE_H = 160  # display height of every image of a row
 GAP, TEXT_H = 6, 16

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import torch
 
-from train.checkpoints import depth_state_for_init, load_checkpoint, load_depth_state
-from train.config import Config, ConfigError
-from train.models.weights import arch, resolve, sha256
+from kbr.train.checkpoints import depth_state_for_init, load_checkpoint, load_depth_state
+from kbr.train.config import Config, ConfigError
+from kbr.train.models.weights import arch, resolve, sha256
 
 NETS = ("depth", "pose")  # what --init can fill (--init-nets picks)
 POSE_PREFIX = "nets.pose."

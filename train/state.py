@@ -17,11 +17,11 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from train.checkpoints import load_checkpoint
-from train.config import Config, ConfigError, DataConfig, OptimConfig, TrainConfig, parse_config
-from train.distributed import all_gather_object, dist_env
-from train.objective import KBRModel
-from train.schedule import lr_lambda, param_groups
+from kbr.train.checkpoints import load_checkpoint
+from kbr.train.config import Config, ConfigError, DataConfig, OptimConfig, TrainConfig, parse_config
+from kbr.train.distributed import all_gather_object, dist_env
+from kbr.train.objective import KBRModel
+from kbr.train.schedule import lr_lambda, param_groups
 
 CKPT_FORMAT = 1
 

@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from train.augment import apply_batch
-from train.config import Config, ConfigError, save_config
-from train.data import SupportDataset
-from train.distributed import (
+from kbr.train.augment import apply_batch
+from kbr.train.config import Config, ConfigError, save_config
+from kbr.train.data import SupportDataset
+from kbr.train.distributed import (
     all_reduce_mean,
     all_reduce_min,
     barrier,
@@ -44,17 +44,17 @@ from train.distributed import (
     init_distributed,
     wrap_ddp,
 )
-from train.interrupt import stop_on_signals
-from train.loader import build_datasets, build_loader
-from train.models.encoders import check_encoders
-from train.models.factory import format_param_counts, param_counts
-from train.monitor import CollapseMonitor
-from train.objective import KBRModel
-from train.runlog import RunLog
-from train.schedule import describe_schedule
-from train.start import apply_start, collapse_hint, plan_start
-from train.state import Run, build_run, current_epoch, resume_run, save_run, save_weights
-from train.validation import to_device, validate_datasets
+from kbr.train.interrupt import stop_on_signals
+from kbr.train.loader import build_datasets, build_loader
+from kbr.train.models.encoders import check_encoders
+from kbr.train.models.factory import format_param_counts, param_counts
+from kbr.train.monitor import CollapseMonitor
+from kbr.train.objective import KBRModel
+from kbr.train.runlog import RunLog
+from kbr.train.schedule import describe_schedule
+from kbr.train.start import apply_start, collapse_hint, plan_start
+from kbr.train.state import Run, build_run, current_epoch, resume_run, save_run, save_weights
+from kbr.train.validation import to_device, validate_datasets
 
 
 # ----------------------------------------------------------------------------------------------- setup

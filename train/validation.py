@@ -7,10 +7,10 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from train.config import DataConfig
-from train.data import SupportDataset
-from train.monitor import validation_spread
-from train.objective import KBRModel
+from kbr.train.config import DataConfig
+from kbr.train.data import SupportDataset
+from kbr.train.monitor import validation_spread
+from kbr.train.objective import KBRModel
 
 
 def to_device(batch: dict, device: torch.device) -> dict:

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from curate.util import pid_alive
+from kbr.curate.util import pid_alive
 
 COOKIE_PREFIX = "kbr-cookies-"  # + "<pid>-": the private copies in the temp folder, swept once their process died
 

@@ -24,12 +24,21 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from urllib.parse import urlparse
 
-from curate.download.cookies import private_cookies
-from curate.download.limiter import Limits, slot
-from curate.manifest import ManifestRow, link_local
-from curate.status import CORRUPT_UPSTREAM, IO_ERROR, LINK_LOCAL, LONG_BACKOFF, OK, StageResult, classify, is_permanent
-from curate.util import atomic_write_json, commit, disk_error, file_stamp, read_json, redact_url, sha256_file
-from curate.video import VideoError, probe
+from kbr.curate.download.cookies import private_cookies
+from kbr.curate.download.limiter import Limits, slot
+from kbr.curate.manifest import ManifestRow, link_local
+from kbr.curate.status import (
+    CORRUPT_UPSTREAM,
+    IO_ERROR,
+    LINK_LOCAL,
+    LONG_BACKOFF,
+    OK,
+    StageResult,
+    classify,
+    is_permanent,
+)
+from kbr.curate.util import atomic_write_json, commit, disk_error, file_stamp, read_json, redact_url, sha256_file
+from kbr.curate.video import VideoError, probe
 
 # itag 136 is YouTube's 1280x720 H.264 video-only stream, the one the paper used; then any 720p H.264
 # video-only stream; then the largest video-only stream up to 720p that is not AV1 (resolution matters

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from curate.index import FRAMES, VIDEOS, index_dir, write_index
-from curate.util import commit, die_with_parent, run_lock, sweep_tmp, tmp_name
+from kbr.curate.index import FRAMES, VIDEOS, index_dir, write_index
+from kbr.curate.util import commit, die_with_parent, run_lock, sweep_tmp, tmp_name
 
 SPLIT_FILES = {"train": "train_files.txt", "val": "val_files.txt", "test": "test_files.txt"}
 PRECEDENCE = ("test", "val", "train")  # a frame listed in two split files keeps the first: test is never a target

@@ -22,7 +22,7 @@ import re
 from collections import defaultdict
 from pathlib import Path
 
-from curate.imports.common import (
+from kbr.curate.imports.common import (
     Frame,
     ImportInputError,
     Video,

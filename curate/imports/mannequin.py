@@ -19,7 +19,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from curate.imports.common import (
+from kbr.curate.imports.common import (
     Frame,
     ImportInputError,
     Video,

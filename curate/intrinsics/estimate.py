@@ -34,18 +34,18 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from curate.intrinsics import colmap
-from curate.intrinsics.camera import (
+from kbr.curate.intrinsics import colmap
+from kbr.curate.intrinsics.camera import (
     DISTORTION,
     check_camera,
     fov_deg,
     scale_intrinsics,
     split_params,
 )
-from curate.intrinsics.plan import IntrinsicsParams, retry_plan
-from curate.intrinsics.windows import Row, candidate_windows, motion_score, select_windows, spread, thumbnail
-from curate.status import StageResult
-from curate.util import TMP_MARK, atomic_write_json, read_json, tmp_name
+from kbr.curate.intrinsics.plan import IntrinsicsParams, retry_plan
+from kbr.curate.intrinsics.windows import Row, candidate_windows, motion_score, select_windows, spread, thumbnail
+from kbr.curate.status import StageResult
+from kbr.curate.util import TMP_MARK, atomic_write_json, read_json, tmp_name
 
 RESULT = "intrinsics.json"
 WORKSPACE = "workspace"
@@ -128,7 +128,7 @@ def read_frames(root: Path, dataset: str, video_id: str) -> tuple[list[Row], int
     """
     import pyarrow.parquet as pq
 
-    from curate.frames import PART  # avoid loading PyAV for pure callers
+    from kbr.curate.frames import PART  # avoid loading PyAV for pure callers
 
     table = pq.read_table(Path(root) / dataset / "frames" / video_id / PART).to_pylist()
     if not table:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from curate.intrinsics.camera import PARAM_NAMES
+from kbr.curate.intrinsics.camera import PARAM_NAMES
 
 
 @dataclass(frozen=True)

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from curate.intrinsics.camera import DISTORTION, scale_intrinsics
-from curate.intrinsics.estimate import read_result
-from curate.status import OK
+from kbr.curate.intrinsics.camera import DISTORTION, scale_intrinsics
+from kbr.curate.intrinsics.estimate import read_result
+from kbr.curate.status import OK
 
 CRIBS_K = (650.0, 650.0, 640.0, 360.0, 1280, 720)  # fx, fy, cx, cy at width, height: CribsTV's fixed camera
 

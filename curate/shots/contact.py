@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from curate.util import atomic_write_bytes
+from kbr.curate.util import atomic_write_bytes
 
 FRAME_W, CAPTION_H, LINE_H, COLUMNS = 128, 18, 12, 3
 TILE_W = 3 * FRAME_W  # first, middle and last frame side by side

@@ -9,8 +9,8 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from curate.manifest import SAFE_ID, ManifestError, csv_rows
-from curate.shots.detect import Thresholds, verdict
+from kbr.curate.manifest import SAFE_ID, ManifestError, csv_rows
+from kbr.curate.shots.detect import Thresholds, verdict
 
 REJECT_COLUMNS = ("video_id", "scene", "reason")
 

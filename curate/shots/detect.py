@@ -54,9 +54,9 @@ from pathlib import Path
 
 import numpy as np
 
-from curate.sampling import Tick, shot_ticks
-from curate.status import RERUN, StageResult
-from curate.util import atomic_write_bytes, atomic_write_json, read_json
+from kbr.curate.sampling import Tick, shot_ticks
+from kbr.curate.status import RERUN, StageResult
+from kbr.curate.util import atomic_write_bytes, atomic_write_json, read_json
 
 ANALYSIS_WIDTH = 320
 REASONS = ("short", "static", "blur", "zoom", "manual")
@@ -284,7 +284,7 @@ def measure(path: Path, shots: list[tuple[float, float]], p: DetectParams, thumb
     The first is ``scene_<n>.jpg`` (``thumbnail``), the others ``scene_<n>_mid.jpg`` and ``scene_<n>_last.jpg``
     (``thumbnails`` lists all three, in that order).
     """
-    from curate.video import sample_displayed
+    from kbr.curate.video import sample_displayed
 
     per = [{"motion": [], "zoom": [], "r2": [], "sharp": [], "thumbnails": [None] * len(THUMB_ROLES)} for _ in shots]
     thumbs.mkdir(parents=True, exist_ok=True)
@@ -313,8 +313,8 @@ def detect_video(task: ShotTask) -> StageResult:
 
     Also draws the score strip ``task.thumbs / "scores.png"`` for the contact sheet.
     """
-    from curate.shots.contact import write_strip
-    from curate.video import VideoError
+    from kbr.curate.shots.contact import write_strip
+    from kbr.curate.video import VideoError
 
     key = task.params.key()
     done = read_json(task.out)

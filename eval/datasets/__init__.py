@@ -16,19 +16,19 @@ import numpy as np
 
 # name -> module defining ``convert``, or ``module:function`` (imported on use)
 CONVERTERS = {
-    "kitti_eigen_benchmark": "eval.datasets.kitti",
-    "kitti_eigen": "eval.datasets.kitti_eigen",  # raw velodyne, 697 frames
-    "kitti_eigen_zhou": "eval.datasets.kitti:convert_zhou",  # the benchmark's improved depth, 700 frames
-    "syns_val": "eval.datasets.syns",
-    "syns_test": "eval.datasets.syns",
-    "syns_patches": "eval.datasets.syns",  # --opt mode=val|test; the dataset it writes is syns_<mode>
-    "ddad": "eval.datasets.ddad",
-    "diode_indoors": "eval.datasets.diode",
-    "diode_outdoor": "eval.datasets.diode",
-    "sintel": "eval.datasets.sintel",
-    "nyud": "eval.datasets.nyud",
-    "tum": "eval.datasets.tum",
-    "mannequin": "eval.datasets.mannequin",
+    "kitti_eigen_benchmark": "kbr.eval.datasets.kitti",
+    "kitti_eigen": "kbr.eval.datasets.kitti_eigen",  # raw velodyne, 697 frames
+    "kitti_eigen_zhou": "kbr.eval.datasets.kitti:convert_zhou",  # the benchmark's improved depth, 700 frames
+    "syns_val": "kbr.eval.datasets.syns",
+    "syns_test": "kbr.eval.datasets.syns",
+    "syns_patches": "kbr.eval.datasets.syns",  # --opt mode=val|test; the dataset it writes is syns_<mode>
+    "ddad": "kbr.eval.datasets.ddad",
+    "diode_indoors": "kbr.eval.datasets.diode",
+    "diode_outdoor": "kbr.eval.datasets.diode",
+    "sintel": "kbr.eval.datasets.sintel",
+    "nyud": "kbr.eval.datasets.nyud",
+    "tum": "kbr.eval.datasets.tum",
+    "mannequin": "kbr.eval.datasets.mannequin",
 }
 
 
@@ -60,7 +60,7 @@ def convert(name: str, src: Path, out: Path, protocol: str = "kbr", **options) -
         ValueError: unknown dataset name or protocol.
         MissingDataset: the official layout is not under ``src``.
     """
-    from eval.protocol import check_protocol
+    from kbr.eval.protocol import check_protocol
 
     if name not in CONVERTERS:
         raise ValueError(f"unknown dataset {name!r}: choose one of {', '.join(CONVERTERS)}")

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, read_json, read_npy, require
-from eval.geometry import intrinsics
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, read_json, read_npy, require
+from kbr.eval.geometry import intrinsics
+from kbr.eval.targets import save_targets
 
 SPLITS = {"train": "0", "val": "1"}
 

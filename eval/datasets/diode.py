@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, read_npy, require
-from eval.geometry import intrinsics
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, apply_limit, read_npy, require
+from kbr.eval.geometry import intrinsics
+from kbr.eval.targets import save_targets
 
 NOMINAL = (886.81, 927.06, 512.0, 384.0)
 

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, read_png_depth, require
-from eval.geometry import intrinsics
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, apply_limit, read_png_depth, require
+from kbr.eval.geometry import intrinsics
+from kbr.eval.targets import save_targets
 
 CAMS = {"l": "image_02", "r": "image_03", "2": "image_02", "3": "image_03"}
 

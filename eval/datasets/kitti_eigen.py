@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, require
-from eval.datasets.kitti import camera_K, find_split, read_calib, read_split
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, require
+from kbr.eval.datasets.kitti import camera_K, find_split, read_calib, read_split
+from kbr.eval.targets import save_targets
 
 
 def read_velodyne(path: Path) -> np.ndarray:

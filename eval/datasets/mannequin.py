@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, read_lines, read_npy, require
-from eval.geometry import intrinsics, resize_K
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, apply_limit, read_lines, read_npy, require
+from kbr.eval.geometry import intrinsics, resize_K
+from kbr.eval.targets import save_targets
 
 KBR_SHAPE = (1080, 1920)  # the size the authors' export takes every K to be calibrated at
 

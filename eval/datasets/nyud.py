@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, require
-from eval.geometry import intrinsics
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, apply_limit, require
+from kbr.eval.geometry import intrinsics
+from kbr.eval.targets import save_targets
 
 K_RGB = (5.1885790117450188e02, 5.1946961112127485e02, 3.2558244941119034e02, 2.5373616633400465e02)
 

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, read_lines, require
-from eval.geometry import pad_K
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, apply_limit, read_lines, require
+from kbr.eval.geometry import pad_K
+from kbr.eval.targets import save_targets
 
 TAG_FLOAT = 202021.25
 

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, apply_limit, read_lines, read_npy, require
-from eval.geometry import intrinsics, resize_K
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, apply_limit, read_lines, read_npy, require
+from kbr.eval.geometry import intrinsics, resize_K
+from kbr.eval.targets import save_targets
 
 FOV_DEG = (25.46, 84.10)  # (vertical, horizontal)
 SHAPE = (376, 1242)

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets import MissingDataset, read_lines, read_png_depth, require
-from eval.geometry import intrinsics
-from eval.targets import save_targets
+from kbr.eval.datasets import MissingDataset, read_lines, read_png_depth, require
+from kbr.eval.geometry import intrinsics
+from kbr.eval.targets import save_targets
 
 K_FREIBURG = {"freiburg1": (517.3, 516.5, 318.6, 255.3), "freiburg2": (520.9, 521.0, 325.1, 249.7),
               "freiburg3": (535.4, 539.2, 320.1, 247.6)}

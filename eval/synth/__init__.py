@@ -10,6 +10,6 @@ Modules (numpy, PyAV, Pillow and pyarrow only; nothing here imports the test sui
   ``render_corridor``, ``write_fixture``): the learning check's fixture and the training demo.
 - ``eval.synth.planes``: planes with exact depth (``render_scene``): the evaluation demo's scene.
 
-``python -m eval.synth clips OUT`` writes the demo clips and manifests, ``python -m eval.synth corridor OUT`` the
-corridor clip and its manifest (see ``eval.synth.__main__``).
+``python -m kbr.eval.synth clips OUT`` writes the demo clips and manifests,
+``python -m kbr.eval.synth corridor OUT`` the corridor clip and its manifest (see ``eval.synth.__main__``).
 """

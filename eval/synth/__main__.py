@@ -1,4 +1,4 @@
-"""``python -m eval.synth {clips,clip,corridor} OUT``: write the rendered demo inputs."""
+"""``python -m kbr.eval.synth {clips,clip,corridor} OUT``: write the rendered demo inputs."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ def main(argv: list[str] | None = None) -> None:
     Args:
         argv: arguments without the program name (default: ``sys.argv[1:]``).
     """
-    parser = argparse.ArgumentParser(prog="python -m eval.synth",
+    parser = argparse.ArgumentParser(prog="python -m kbr.eval.synth",
                                      description="Write the rendered inputs of the bundled demo.")
     sub = parser.add_subparsers(dest="cmd", required=True)
     clips = sub.add_parser("clips", help="write the demo clips, a tour and their manifests (demo.csv, "
@@ -28,16 +28,16 @@ def main(argv: list[str] | None = None) -> None:
     corridor.add_argument("--frames", type=int, default=300)
     args = parser.parse_args(argv)
     if args.cmd == "clips":
-        from eval.synth.clips import write_demo
+        from kbr.eval.synth.clips import write_demo
 
         print(write_demo(args.out))
     elif args.cmd == "clip":
-        from eval.synth.clips import render_video
+        from kbr.eval.synth.clips import render_video
 
         w, h = (int(v) for v in args.size.split("x"))
         print(render_video(args.out, fps=args.fps, duration_s=args.duration, size=(w, h), gop=60).path)
     else:
-        from eval.synth.corridor import write_fixture
+        from kbr.eval.synth.corridor import write_fixture
 
         print(write_fixture(args.out, args.frames)[0])
 

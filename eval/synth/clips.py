@@ -9,8 +9,8 @@ image, so a test can tell exactly which source frame an extracted image came fro
 `render_tour` renders an edited real-estate-style tour: shots joined by hard cuts at known frames,
 with camera motion chosen per shot (pan, static, zoom, blurred pan) for the CribsTV shot filters.
 
-Run ``python -m eval.synth clips OUT`` to write the bundled demo clips (videos + a manifest with a ``path``
-column), ``python -m eval.synth clip OUT`` to render one clip.
+Run ``python -m kbr.eval.synth clips OUT`` to write the bundled demo clips (videos + a manifest with a ``path``
+column), ``python -m kbr.eval.synth clip OUT`` to render one clip.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ camera moves forward and sways sideways with a little yaw, which gives parallax 
 intersected with the five planes in numpy; textures (``eval.synth.clips.texture``) are sampled at a fixed
 density in texels per metre, with 2x2 supersampling against aliasing. Depth is the z-depth at the pixel centres.
 
-``python -m eval.synth corridor OUT`` writes ``OUT/corridor01.mp4`` and the manifest ``OUT/corridor.csv``
+``python -m kbr.eval.synth corridor OUT`` writes ``OUT/corridor01.mp4`` and the manifest ``OUT/corridor.csv``
 (``video_id,path,category,subcategory,trim_start_s,trim_end_s``) ready for ``kbr curate all``.
 """
 
@@ -19,7 +19,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from eval.synth.clips import texture
+from kbr.eval.synth.clips import texture
 
 FLOOR_Y, CEIL_Y, WALL_X, END_Z = 1.0, -1.4, 1.6, 40.0
 TEXELS_PER_M, TEX = 48.0, 512

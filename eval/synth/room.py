@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from curate.index import FRAME_PART
+from kbr.curate.index import FRAME_PART
 
 HALF = np.array([3.0, 1.5, 3.0])  # room half-extents (m): 6 m wide, 3 m high, 6 m deep
 TEXELS_PER_M = 128.0

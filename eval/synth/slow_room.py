@@ -26,7 +26,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from eval.synth.room import TINTS, wall_textures
+from kbr.eval.synth.room import TINTS, wall_textures
 
 FPS = 10
 TEXELS_PER_M = 96.0

@@ -8,9 +8,9 @@ from dataclasses import replace
 
 import pytest
 
-from curate.config import ConfigError, CurateConfig
-from curate.intrinsics.plan import IntrinsicsParams
-from curate.shots.detect import DetectParams, Thresholds
+from kbr.curate.config import ConfigError, CurateConfig
+from kbr.curate.intrinsics.plan import IntrinsicsParams
+from kbr.curate.shots.detect import DetectParams, Thresholds
 
 
 def test_defaults_are_valid(tmp_path):
@@ -45,8 +45,8 @@ def test_cli_options_take_their_bounds_from_the_config_table():
     # One table for the CLI's ranges and CurateConfig's checks: a bound written into an option by hand drifts.
     import typer
 
-    from curate.cli import app
-    from curate.config import _RANGES
+    from kbr.curate.cli import app
+    from kbr.curate.config import _RANGES
 
     params = {}
     for command in typer.main.get_command(app).commands.values():

@@ -12,9 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from curate.shots.contact import SHEET_W, STRIP_H
-from curate.shots.detect import missed_cut_hints
-from eval.synth.clips import Shot, read_code, render_tour
+from kbr.curate.shots.contact import SHEET_W, STRIP_H
+from kbr.curate.shots.detect import missed_cut_hints
+from kbr.eval.synth.clips import Shot, read_code, render_tour
 from tests.helpers import curate, write_manifest
 
 FPS = 30
@@ -158,8 +158,8 @@ def test_missed_cut_hint_rule():
 
 def test_a_static_shot_gets_no_missed_cut_hint():
     # issue 31: a long shot rejected as static was told to "try --detector content"
-    from curate.shots.decide import decide
-    from curate.shots.detect import Thresholds
+    from kbr.curate.shots.decide import decide
+    from kbr.curate.shots.detect import Thresholds
 
     shots = [{"scene": i, "start_s": 2.0 * i, "end_s": 2.0 * i + 2, "motion_px": 2.0, "zoom_ratio": 0.0,
               "zoom_r2": 0.0, "sharpness": [100.0] * 4, "peak_s": None, "peak_score": None} for i in range(4)]

@@ -3,9 +3,16 @@
 import pytest
 import yt_dlp
 
-from curate.download.fetch import FORMAT, DownloadOptions, DownloadTask, fetch_video, parse_extractor_args, ydl_params
-from curate.manifest import ManifestRow
-from curate.status import classify, is_permanent
+from kbr.curate.download.fetch import (
+    FORMAT,
+    DownloadOptions,
+    DownloadTask,
+    fetch_video,
+    parse_extractor_args,
+    ydl_params,
+)
+from kbr.curate.manifest import ManifestRow
+from kbr.curate.status import classify, is_permanent
 
 
 @pytest.mark.parametrize("message, status", [

@@ -7,9 +7,9 @@ import sys
 
 import pytest
 
-from curate.executor import GiB, LocalExecutor, Resources, parse_resources
-from curate.frames import FrameTask
-from curate.ray_executor import ray_request
+from kbr.curate.executor import GiB, LocalExecutor, Resources, parse_resources
+from kbr.curate.frames import FrameTask
+from kbr.curate.ray_executor import ray_request
 from tests.helpers import REPO, curate, kill_worker, same_index, tables
 
 LARGEST = {"CPU": 2.0, "memory": 16 * GiB, "GPU": 0.0}
@@ -57,7 +57,7 @@ def test_killed_pool_worker_is_retried_or_reported(tmp_path, long_videos):
     assert curate(*base, "--root", tmp_path / "one").exit_code == 0
     root = tmp_path / "pool"
     video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / ".tmp-l1"  # staging
-    cmd = [sys.executable, "-m", "curate", *map(str, base), "--root", str(root), "--jobs", "2"]
+    cmd = [sys.executable, "-m", "kbr.curate", *map(str, base), "--root", str(root), "--jobs", "2"]
 
     proc = subprocess.Popen([*cmd, "--worker-retries", "0"], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from eval.synth.clips import render_video
+from kbr.eval.synth.clips import render_video
 from tests.helpers import REPO, curate, tables, write_manifest
 
 CURATED = ["--trim-s", "0", "--keep", "50", "--every", "50", "--split-gap", "5"]  # as `make demo` curates
@@ -110,7 +110,8 @@ def test_a_killed_driver_takes_its_workers_and_keeps_the_lock_until_they_are_gon
         rows.append({"video_id": f"l{i}", "path": str(tmp_path / f"l{i}.mp4"), "category": "natural"})
     manifest = write_manifest(tmp_path / "k.csv", rows)
     root = tmp_path / "d"
-    cmd = [sys.executable, "-m", "curate", "all", str(manifest), "--root", str(root), "--trim-s", "1", "--jobs", "2"]
+    cmd = [sys.executable, "-m", "kbr.curate", "all", str(manifest), "--root", str(root), "--trim-s", "1",
+           "--jobs", "2"]
     driver = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
     while driver.poll() is None and len(list((root / "k" / "frames").glob(".tmp-l*/*/*.jpg"))) < 20 and \
@@ -171,7 +172,7 @@ def test_a_truncated_new_source_leaves_the_earlier_frames_and_says_so(tmp_path, 
 
 
 def test_a_run_killed_between_the_swap_renames_recovers_the_new_frames(tmp_path, videos):
-    from curate.frames import DONE, staging
+    from kbr.curate.frames import DONE, staging
 
     src = tmp_path / "clip.mp4"
     shutil.copyfile(videos["v25"].path, src)

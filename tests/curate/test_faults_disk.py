@@ -90,7 +90,7 @@ def test_a_full_disk_while_writing_the_index_leaves_the_old_pair(disk, tmp_path,
     assert {n: (index / n).read_bytes() for n in before} == before  # neither changed
     assert _temps(root) == []
 
-    from curate.index import index_problem
+    from kbr.curate.index import index_problem
 
     filler.unlink()
     assert curate("index", m, "--root", root, "--split-gap", "3").exit_code == 0

@@ -84,7 +84,7 @@ def test_a_password_in_a_url_is_stored_nowhere(tmp_path, server):
 
 
 KILLED = """import os, signal, sys
-from curate.download.fetch import private_cookies
+from kbr.curate.download.fetch import private_cookies
 with private_cookies(sys.argv[1]) as copy:
     print(copy, flush=True)
     os.kill(os.getpid(), signal.SIGKILL)
@@ -115,7 +115,7 @@ def test_the_cookie_copy_of_a_killed_run_is_swept_by_the_next(tmp_path, videos):
 
 def test_the_cookie_sweep_leaves_a_file_that_only_shares_the_prefix(tmp_path):
     # house rule: nothing is deleted that the user did not ask to delete; only our own copies' names are swept
-    from curate.download.cookies import sweep_cookie_copies
+    from kbr.curate.download.cookies import sweep_cookie_copies
 
     mine = tmp_path / "kbr-cookies-mine.txt"  # the user's, say
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)

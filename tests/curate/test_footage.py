@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from curate.sampling import exact, grid_window, kept_blocks
-from curate.video import duration, probe, sample_displayed
-from eval.synth.clips import (
+from kbr.curate.sampling import exact, grid_window, kept_blocks
+from kbr.curate.video import duration, probe, sample_displayed
+from kbr.eval.synth.clips import (
     Shot,
     read_code,
     remux,

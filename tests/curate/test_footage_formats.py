@@ -11,10 +11,10 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from curate.sampling import exact, grid_window, kept_blocks
-from curate.status import PERMANENT, RERUN, TRANSIENT
-from curate.video import VideoError, duration, probe, sample_displayed, upright
-from eval.synth.clips import (
+from kbr.curate.sampling import exact, grid_window, kept_blocks
+from kbr.curate.status import PERMANENT, RERUN, TRANSIENT
+from kbr.curate.video import VideoError, duration, probe, sample_displayed, upright
+from kbr.eval.synth.clips import (
     damage,
     read_code,
     render_clip,

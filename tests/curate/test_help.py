@@ -7,7 +7,7 @@ import re
 
 from typer.testing import CliRunner
 
-from curate.cli import app
+from kbr.curate.cli import app
 
 
 def test_curate_all_help():

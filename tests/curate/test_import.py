@@ -10,8 +10,8 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from curate.cli import app
-from eval.synth.clips import texture
+from kbr.curate.cli import app
+from kbr.eval.synth.clips import texture
 
 P02 = (720.0, 721.0, 60.5, 18.25)  # fx, fy, cx, cy of P_rect_02 (P_rect_03: cx + 1)
 
@@ -113,11 +113,11 @@ def test_kitti_layout(tmp_path):
     assert (f["fx"], f["fy"], f["cx"], f["cy"]) == pytest.approx((fx / 2, fy / 2, cx / 2, cy / 2))
     cfg = json.loads((root / "kitti" / "index" / "config.json").read_text())
     assert cfg["kind"] == "kitti" and cfg["transcode"] is None
-    from curate.index import index_problem
+    from kbr.curate.index import index_problem
 
     assert index_problem(root, "kitti") is None  # the tables of one build
 
-    from train.data import DatasetSpec, SupportDataset
+    from kbr.train.data import DatasetSpec, SupportDataset
 
     ds = SupportDataset(DatasetSpec(root / "kitti"), "train")
     test_row = next(i for i in range(len(ds.key)) if ds.cols["split"][i] == "test")
@@ -239,7 +239,7 @@ def test_corrupt_jpeg_is_a_status(tmp_path):
 
 
 def test_lock_held(tmp_path):
-    from curate.util import run_lock
+    from kbr.curate.util import run_lock
 
     src, splits = make_kitti(tmp_path)
     root = tmp_path / "data"
@@ -250,8 +250,8 @@ def test_lock_held(tmp_path):
 
 def test_mixture_trains_and_shows(tmp_path):
     """A `tiny` run and a `kbr` show-batch over SlowTV, KITTI and the Mannequin Challenge together."""
+    from kbr.train.cli import app as train_app
     from tests.helpers import make_dataset
-    from train.cli import app as train_app
 
     root = tmp_path / "data"
     slowtv = make_dataset(root, "slowtv", size=(64, 48))

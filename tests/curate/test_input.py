@@ -13,7 +13,7 @@ import tempfile
 
 import pytest
 
-from curate.download.fetch import private_cookies
+from kbr.curate.download.fetch import private_cookies
 from tests.helpers import COOKIE, CookieServer, curate, tables, url_rows, write_cookies, write_manifest
 
 ROW = {"video_id": "a", "url": "https://example.com/a.mp4", "category": "natural"}
@@ -220,8 +220,8 @@ def test_a_quoted_field_over_two_lines_keeps_later_line_numbers(tmp_path):
 
 
 def test_rejects_file_not_utf8_names_the_line(tmp_path):
-    from curate.manifest import ManifestError
-    from curate.shots.decide import read_rejects
+    from kbr.curate.manifest import ManifestError
+    from kbr.curate.shots.decide import read_rejects
 
     p = tmp_path / "r.csv"
     p.write_bytes(b"video_id,scene,reason\nabc,3,caf\xe9\n")
@@ -233,8 +233,8 @@ def test_rejects_file_not_utf8_names_the_line(tmp_path):
 def test_proxy_password_never_reaches_config_json(tmp_path, monkeypatch):
     import json
 
-    from curate.config import CurateConfig
-    from curate.download.fetch import DownloadOptions
+    from kbr.curate.config import CurateConfig
+    from kbr.curate.download.fetch import DownloadOptions
 
     proxy = "http://user:s3cret-pw@proxy.example:3128"
     monkeypatch.setattr("sys.argv", ["kbr", "curate", "all", "m.csv", "--proxy", proxy])

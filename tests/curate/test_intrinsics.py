@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from curate.intrinsics import colmap
-from curate.intrinsics.camera import K_matrix, check_camera, scale_intrinsics, split_params
-from curate.intrinsics.estimate import (
+from kbr.curate.intrinsics import colmap
+from kbr.curate.intrinsics.camera import K_matrix, check_camera, scale_intrinsics, split_params
+from kbr.curate.intrinsics.estimate import (
     RESULT,
     WORKSPACE,
     IntrinsicsParams,
@@ -26,9 +26,9 @@ from curate.intrinsics.estimate import (
     task_key,
     with_default_k,
 )
-from curate.intrinsics.windows import candidate_windows, motion_score, select_windows
-from curate.util import TMP_MARK, atomic_write_json
-from eval.synth.room import render_room
+from kbr.curate.intrinsics.windows import candidate_windows, motion_score, select_windows
+from kbr.curate.util import TMP_MARK, atomic_write_json
+from kbr.eval.synth.room import render_room
 
 DEFAULT_K = (400.0, 400.0, 320.0, 180.0)
 
@@ -332,7 +332,7 @@ def test_the_curate_pipeline_fills_k_from_colmap(room, tmp_path, executor):
     from PIL import Image
     from typer.testing import CliRunner
 
-    from curate.cli import app
+    from kbr.curate.cli import app
     from tests.helpers import write_manifest
 
     clip = tmp_path / "room.mp4"
@@ -351,7 +351,7 @@ def test_the_curate_pipeline_fills_k_from_colmap(room, tmp_path, executor):
             "--colmap", "--colmap-frames", "60"]
     if executor == "ray":
         pytest.importorskip("ray")
-        res = subprocess.run([sys.executable, "-m", "curate", *args, "--executor", "ray", "--ray-cpus", "2"],
+        res = subprocess.run([sys.executable, "-m", "kbr.curate", *args, "--executor", "ray", "--ray-cpus", "2"],
                              cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=900)
         assert res.returncode == 0, res.stderr[-3000:]
         assert "warning: intrinsics: asked for" in res.stderr  # 4 CPUs requested, the largest node has 2

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from curate.download.limiter import DownloadLimiter, Limits, slot
+from kbr.curate.download.limiter import DownloadLimiter, Limits, slot
 from tests.helpers import curate, max_in_window, tables, url_rows, write_manifest
 
 

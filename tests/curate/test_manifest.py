@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from curate.manifest import ManifestError, read_manifest, youtube_id
+from kbr.curate.manifest import ManifestError, read_manifest, youtube_id
 from tests.helpers import write_manifest
 
 REPO = Path(__file__).resolve().parents[2]

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from eval.synth.clips import read_code, render_video
+from kbr.eval.synth.clips import read_code, render_video
 from tests.helpers import FAST, REPO, curate, tables, url_rows, write_manifest
 
 
@@ -170,7 +170,7 @@ def test_kill_and_resume_gives_the_uninterrupted_index(tmp_path, server):
         render_video(server.folder / f"{name}.mp4", fps=30, duration_s=90, size=(320, 192), gop=60, seed=7)
     manifest = write_manifest(tmp_path / "k.csv", url_rows(server, {"l1": "long1.mp4", "l2": "long2.mp4",
                                                                     "gone": "nope.mp4"}))
-    base = [sys.executable, "-m", "curate", "all", str(manifest), "--trim-s", "1", "--retries", "0"]
+    base = [sys.executable, "-m", "kbr.curate", "all", str(manifest), "--trim-s", "1", "--retries", "0"]
     subprocess.run([*base, "--root", str(tmp_path / "clean")], cwd=REPO, check=False, capture_output=True)
     killed = tmp_path / "killed"
     _run_killed([*base, "--root", str(killed)], killed, kill_after_images=40)

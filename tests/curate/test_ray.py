@@ -1,7 +1,7 @@
 """--executor ray on a local Ray instance (2 CPUs): the same index as the local executor, worker deaths
 retried or reported, a killed driver resumed, and the shared download budget held across Ray workers.
 
-Ray runs in a child process (`python -m curate ... --executor ray`), the way a user runs it; the local
+Ray runs in a child process (`python -m kbr.curate ... --executor ray`), the way a user runs it; the local
 reference runs in this process.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from eval.synth.clips import Shot, render_tour
+from kbr.eval.synth.clips import Shot, render_tour
 from tests.helpers import (
     FAST,
     REPO,
@@ -39,7 +39,7 @@ RAY = ["--executor", "ray", "--ray-cpus", "2"]
 
 
 def ray_curate(*args, check: bool = True) -> subprocess.CompletedProcess:
-    res = subprocess.run([sys.executable, "-m", "curate", *map(str, args)], cwd=REPO, capture_output=True,
+    res = subprocess.run([sys.executable, "-m", "kbr.curate", *map(str, args)], cwd=REPO, capture_output=True,
                          text=True, timeout=600)
     assert not check or res.returncode in (0, 1), res.stderr[-3000:]
     return res
@@ -119,7 +119,7 @@ def test_killed_worker_is_retried_or_reported(tmp_path, long_videos):
     assert curate(*base, "--root", tmp_path / "local").exit_code == 0
     root = tmp_path / "ray"
     video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / ".tmp-l1"  # staging
-    cmd = [sys.executable, "-m", "curate", *map(str, base), "--root", str(root), *RAY]
+    cmd = [sys.executable, "-m", "kbr.curate", *map(str, base), "--root", str(root), *RAY]
 
     # no retries left: the lost worker is a status row and the other video still completes
     proc = subprocess.Popen([*cmd, "--worker-retries", "0"], cwd=REPO, stdout=subprocess.DEVNULL,
@@ -147,7 +147,7 @@ def test_killed_driver_resumes_to_the_same_index(tmp_path, long_videos):
     assert curate(*base, "--root", tmp_path / "local").exit_code == 0
     root = tmp_path / "ray"
     video, frames = root / "k" / "videos" / "l1.mp4", root / "k" / "frames" / ".tmp-l1"  # staging
-    proc = subprocess.Popen([sys.executable, "-m", "curate", *map(str, base), "--root", str(root), *RAY], cwd=REPO,
+    proc = subprocess.Popen([sys.executable, "-m", "kbr.curate", *map(str, base), "--root", str(root), *RAY], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300
     while len(list(frames.rglob("*.jpg"))) < 20 and time.time() < deadline and proc.poll() is None:
@@ -177,7 +177,7 @@ def test_the_ray_driver_alone_holds_the_run_lock(tmp_path, long_videos):
     base = ["all", long_videos, "--root", root, "--trim-s", "1", "--retries", "0"]
     lock, frames = root / "k" / ".lock", root / "k" / "frames"
     log = open(tmp_path / "driver.log", "w")  # a file, not a pipe: nobody reads while the second run runs
-    driver = subprocess.Popen([sys.executable, "-m", "curate", *map(str, base), *RAY], cwd=REPO,
+    driver = subprocess.Popen([sys.executable, "-m", "kbr.curate", *map(str, base), *RAY], cwd=REPO,
                               stdout=subprocess.DEVNULL, stderr=log)
     log.close()
     while driver.poll() is None and not list(frames.rglob("*.jpg")):

@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from eval.synth.clips import Shot, read_code, render_tour, render_video
+from kbr.eval.synth.clips import Shot, read_code, render_tour, render_video
 from tests.helpers import REPO, curate, tables, url_rows, write_manifest
 
 QUICK = ["--keep", "10", "--every", "25", "--split-gap", "5"]
@@ -200,7 +200,7 @@ def test_damaged_videos_alone_are_redone_and_counted(tmp_path, videos):
 
 HOLD = """import sys
 from pathlib import Path
-from curate.util import run_lock
+from kbr.curate.util import run_lock
 with run_lock(Path(sys.argv[1])):
     print("held", flush=True)
     sys.stdin.read()
@@ -224,7 +224,7 @@ def long_clip(tmp_path):
 
 def test_a_second_run_exits_2_while_another_runs(tmp_path, long_clip):
     root = tmp_path / "d"
-    cmd = [sys.executable, "-m", "curate", "all", str(long_clip), "--root", str(root), "--trim-s", "1"]
+    cmd = [sys.executable, "-m", "kbr.curate", "all", str(long_clip), "--root", str(root), "--trim-s", "1"]
     first = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     while first.poll() is None and not list(root.rglob("*.jpg")):
         time.sleep(0.01)
@@ -250,7 +250,7 @@ def test_wait_waits_and_the_lock_dies_with_its_holder(tmp_path, videos):
         assert _errors(res.output)[0].startswith(f"error: another kbr curate run (pid {holder.pid}, started ")
         assert not (root / "w" / "videos").exists()  # refused before any work
 
-        waiting = subprocess.Popen([sys.executable, "-m", "curate", "all", str(manifest), "--root", str(root),
+        waiting = subprocess.Popen([sys.executable, "-m", "kbr.curate", "all", str(manifest), "--root", str(root),
                                     *FAST, "--wait"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                    text=True, env={**os.environ, "COLUMNS": "400"})
         seen = ""
@@ -272,7 +272,7 @@ def test_wait_waits_and_the_lock_dies_with_its_holder(tmp_path, videos):
 
 
 def test_sweep_leaves_the_temp_files_of_live_processes(tmp_path):
-    from curate.util import sweep_tmp
+    from kbr.curate.util import sweep_tmp
 
     live = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE)
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
@@ -315,9 +315,9 @@ def disk_log(monkeypatch):
 
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name a descriptor")
 def test_commits_sync_the_file_then_rename_then_sync_the_folder(tmp_path, disk_log):
-    from curate.frames import PART as FRAME_PART_NAME
-    from curate.index import FRAME_PART, write_table
-    from curate.util import atomic_write_json, commit, tmp_name
+    from kbr.curate.frames import PART as FRAME_PART_NAME
+    from kbr.curate.index import FRAME_PART, write_table
+    from kbr.curate.util import atomic_write_json, commit, tmp_name
 
     def assert_durable(path: Path) -> None:
         (f, tmp), (r, dst), (d, folder) = disk_log
@@ -361,8 +361,8 @@ def test_a_downloaded_video_is_synced_before_its_record_is_committed(tmp_path, s
 
 
 def test_stats_json_is_written_while_the_run_lock_is_held(tmp_path, videos, monkeypatch):
-    from curate import report
-    from curate.util import LockHeld, run_lock
+    from kbr.curate import report
+    from kbr.curate.util import LockHeld, run_lock
 
     data_dir = tmp_path / "d" / "st"
     held: list[bool] = []

@@ -2,7 +2,7 @@ from fractions import Fraction
 
 import pytest
 
-from curate.sampling import assign_splits, exact, grid_window, kept_blocks
+from kbr.curate.sampling import assign_splits, exact, grid_window, kept_blocks
 
 
 def test_grid_window_is_exact_on_decimal_trims():

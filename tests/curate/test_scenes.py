@@ -11,12 +11,12 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from curate.cli import app
-from curate.manifest import ManifestError
-from curate.sampling import assign_shot_splits, shot_blocks, shot_ticks
-from curate.shots.decide import read_rejects
-from curate.shots.detect import Thresholds, flow_stats, sharpness, verdict
-from eval.synth.clips import Shot, read_code, render_tour, texture
+from kbr.curate.cli import app
+from kbr.curate.manifest import ManifestError
+from kbr.curate.sampling import assign_shot_splits, shot_blocks, shot_ticks
+from kbr.curate.shots.decide import read_rejects
+from kbr.curate.shots.detect import Thresholds, flow_stats, sharpness, verdict
+from kbr.eval.synth.clips import Shot, read_code, render_tour, texture
 from tests.helpers import write_manifest
 
 FPS = 30

@@ -12,7 +12,7 @@ import shutil
 
 import pytest
 
-from eval.synth.clips import Shot, render_tour, render_video
+from kbr.eval.synth.clips import Shot, render_tour, render_video
 from tests.helpers import REPO, curate, write_manifest
 
 OPTS = ["--trim-s", "2", "--keep", "10", "--every", "25", "--split-gap", "5"]  # no --retries: index takes these
@@ -194,7 +194,7 @@ def test_cribstv_lines_and_check(tmp_path):
 
 
 def test_a_category_that_cannot_name_a_folder_is_refused(tmp_path):
-    from curate.splits import Dataset, SplitError, Video, require_seqs
+    from kbr.curate.splits import Dataset, SplitError, Video, require_seqs
 
     ds = Dataset("slowtv", 10.0, [Video("a", "00000", "../up", "ok"), Video("b", "00001", "all", "ok")])
     with pytest.raises(SplitError) as e:

@@ -7,7 +7,7 @@ import json
 import pyarrow as pa
 from rich.console import Console
 
-from curate.report import MAX_LISTED, print_summary, split_warning, stats
+from kbr.curate.report import MAX_LISTED, print_summary, split_warning, stats
 from tests.helpers import curate, tables, write_manifest
 
 QUICK = ["--keep", "10", "--every", "25", "--retries", "0"]

@@ -77,7 +77,7 @@ def test_verify_refuses_a_folder_that_is_not_a_dataset(tmp_path):
 def test_verify_rebuilds_index_tables_of_two_builds(tmp_path, videos):
     import pyarrow.parquet as pq
 
-    from curate.index import index_problem
+    from kbr.curate.index import index_problem
 
     m = write_manifest(tmp_path / "two.csv", [{"video_id": "a", "path": str(videos["v25"].path), "category": "n"}])
     root = tmp_path / "d"

@@ -6,9 +6,9 @@ from fractions import Fraction
 
 import pytest
 
-from curate.sampling import exact, grid_window, kept_blocks
-from curate.video import VideoError, duration, probe, sample_displayed
-from eval.synth.clips import read_code, render_video
+from kbr.curate.sampling import exact, grid_window, kept_blocks
+from kbr.curate.video import VideoError, duration, probe, sample_displayed
+from kbr.eval.synth.clips import read_code, render_video
 
 
 def expected_source(pts: list[Fraction], t: Fraction) -> int:

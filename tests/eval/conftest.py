@@ -7,7 +7,7 @@ import warnings
 import pytest
 from PIL import Image
 
-from eval.synth.planes import render_scene
+from kbr.eval.synth.planes import render_scene
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from eval.align import DegenerateAlignment, align, fit_lsqr, fit_median, parse_align
+from kbr.eval.align import DegenerateAlignment, align, fit_lsqr, fit_median, parse_align
 
 
 def test_fit_lsqr_recovers_scale_and_shift_exactly():

@@ -13,8 +13,8 @@ torch = pytest.importorskip("torch")
 F = torch.nn.functional
 
 from kbr import app  # noqa: E402
-from train.checkpoints import is_lightning_checkpoint, load_checkpoint, ours_to_lightning  # noqa: E402
-from train.models.factory import create_depth_net  # noqa: E402
+from kbr.train.checkpoints import is_lightning_checkpoint, load_checkpoint, ours_to_lightning  # noqa: E402
+from kbr.train.models.factory import create_depth_net  # noqa: E402
 
 ENCODER = "resnet10t"
 MEAN, STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
@@ -131,7 +131,7 @@ def test_authors_checkpoint_predicts_what_their_quickstart_predicts(ckpt, tmp_pa
 def test_missing_coarse_heads_and_foreign_nets(tmp_path):
     path = tmp_path / "fine_only.ckpt"
     _, state = lightning_ckpt(path, out_scales=(0,))
-    from train.export import load_lightning_depth_net
+    from kbr.train.export import load_lightning_depth_net
 
     model = load_lightning_depth_net(path)  # a net trained with out_scales [0] still predicts
     assert model(torch.rand(1, 3, 64, 96)).shape == (1, 1, 64, 96)
@@ -172,8 +172,8 @@ def test_checkpoints_are_loaded_safely(tmp_path, ckpt):
 
 
 def test_init_starts_the_depth_net_from_a_checkpoint(tmp_path, ckpt):
+    from kbr.train.trainer import fit
     from tests.helpers import make_dataset, tiny_cfg
-    from train.trainer import fit
 
     data = make_dataset(tmp_path / "data", "mini")
     cfg = tiny_cfg(**{"optim.lr": 1e-12, "model.depth.encoder": ENCODER})  # the weights stay as loaded

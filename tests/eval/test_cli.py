@@ -10,10 +10,10 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from eval.demo import noisy_prediction
-from eval.predict import save_preds
-from eval.targets import save_targets
 from kbr import app
+from kbr.eval.demo import noisy_prediction
+from kbr.eval.predict import save_preds
+from kbr.eval.targets import save_targets
 
 runner = CliRunner()
 
@@ -101,7 +101,7 @@ def test_cli_errors(tmp_path, targets):
 
 
 def test_demo_runs(tmp_path):
-    from eval.demo import run
+    from kbr.eval.demo import run
 
     # a curated index whose val frames get predicted and visualised (they carry no depth)
     root = tmp_path / "data"
@@ -203,7 +203,7 @@ def test_nyud_crop_follows_the_protocol(tmp_path):
 
 
 def test_syns_edge_metrics(tmp_path):
-    from eval.edges import canny
+    from kbr.eval.edges import canny
 
     h, w = 96, 128
     depth = np.full((2, h, w), 20.0, np.float32)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from eval.datasets import CONVERTERS, MissingDataset, convert
-from eval.targets import load_targets
+from kbr.eval.datasets import CONVERTERS, MissingDataset, convert
+from kbr.eval.targets import load_targets
 from tests.helpers import write_png16, write_rgb
 
 
@@ -102,7 +102,7 @@ def test_ddad_projects_lidar_into_the_camera(tmp_path):
     pc = np.array([d * np.linalg.inv(K) @ [u, v, 1] for u, v, d in pix])
     c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
     lidar_pose = _pose((0.5, -0.2, -1.0), (c, 0, 0, s))
-    from eval.datasets.ddad import pose_matrix
+    from kbr.eval.datasets.ddad import pose_matrix
 
     T_wl = pose_matrix(lidar_pose)
     pl = (np.linalg.inv(T_wl) @ np.c_[pc, np.ones(3)].T).T[:, :3]
@@ -133,7 +133,7 @@ def test_ddad_projects_lidar_into_the_camera(tmp_path):
 
 
 def test_ddad_kbr_renders_as_dgp():
-    from eval.datasets.ddad import project_points
+    from kbr.eval.datasets.ddad import project_points
 
     K = np.array([[10.0, 0, 5, 0], [0, 10, 4, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
     # pixel (u, v) = (2.7, 1.2) and, on one pixel, a near point then a farther one (later in the file)

@@ -8,11 +8,11 @@ from __future__ import annotations
 import pytest
 from typer.testing import CliRunner
 
-from curate.cli import app as curate_app
-from eval import demo_trained
-from eval.synth.corridor import write_fixture
+from kbr.curate.cli import app as curate_app
+from kbr.eval import demo_trained
+from kbr.eval.synth.corridor import write_fixture
+from kbr.train.trainer import fit
 from tests.helpers import tiny_cfg
-from train.trainer import fit
 
 
 @pytest.fixture(scope="module")

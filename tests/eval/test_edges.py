@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from eval.edges import canny, edge_metrics
+from kbr.eval.edges import canny, edge_metrics
 
 
 def test_canny_finds_a_step_and_nothing_in_flat_or_border_regions():

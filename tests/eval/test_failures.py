@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from eval.predict import save_preds
-from eval.targets import save_targets
 from kbr import app
+from kbr.eval.predict import save_preds
+from kbr.eval.targets import save_targets
 
 
 def kbr(*args):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from eval.geometry import backproject, crop_mask, eigen_crop, intrinsics, nyud_crop, pad_K, resize_K, to_inv
+from kbr.eval.geometry import backproject, crop_mask, eigen_crop, intrinsics, nyud_crop, pad_K, resize_K, to_inv
 
 
 def test_pad_K_shapes():

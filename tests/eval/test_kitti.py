@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from eval.datasets import convert
-from eval.targets import DATASETS, load_targets
+from kbr.eval.datasets import convert
+from kbr.eval.targets import DATASETS, load_targets
 from tests.helpers import write_png16, write_rgb
 
 HW = (20, 40)
@@ -130,8 +130,8 @@ def test_convert_help_points_at_the_layouts():
 
 
 def test_kitti_eigen_scores_inside_the_garg_crop(tmp_path):
-    from eval.predict import save_preds
-    from eval.runner import run_score
+    from kbr.eval.predict import save_preds
+    from kbr.eval.runner import run_score
 
     src = tmp_path / "kitti_raw"
     write_raw(src)

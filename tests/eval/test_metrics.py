@@ -3,8 +3,8 @@ import itertools
 import numpy as np
 import pytest
 
-from eval.geometry import backproject, intrinsics
-from eval.metrics import (
+from kbr.eval.geometry import backproject, intrinsics
+from kbr.eval.metrics import (
     CLOUD_KEYS,
     CLOUD_MAX_POINTS,
     DEPTH_KEYS,
@@ -180,7 +180,7 @@ def test_kbr_pointcloud_metrics_are_the_authors():
 def test_cloud_distances_in_tree_order_are_every_point_in_pixel_order():
     from scipy.spatial import cKDTree
 
-    from eval.metrics import cloud_distances
+    from kbr.eval.metrics import cloud_distances
 
     rng = np.random.default_rng(3)
     a, b = rng.uniform(0, 3, (2001, 3)), rng.uniform(0, 3, (1500, 3))
@@ -195,7 +195,7 @@ def test_cloud_distances_in_tree_order_are_every_point_in_pixel_order():
 
 def _scenes():
     """(name, pred, target, mask, K): random and structured scenes, masked pixels and far outliers included."""
-    from eval.synth.planes import render_scene
+    from kbr.eval.synth.planes import render_scene
 
     rng = np.random.default_rng(21)
     K = intrinsics(40, 40, 20, 15)
@@ -218,7 +218,7 @@ def _scenes():
 def test_search_is_the_plain_exact_query_bit_for_bit():
     from scipy.spatial import cKDTree
 
-    from eval.metrics import cloud_distances
+    from kbr.eval.metrics import cloud_distances
 
     for name, pred, target, mask, K in _scenes():
         a, b = backproject(pred, K, mask), backproject(target, K, mask)
@@ -244,7 +244,7 @@ def plain_cloud_distances(pts_pred, pts_target, stride=1, workers=-1, exact=True
 
 
 def test_pointcloud_metrics_are_the_plain_query_bit_for_bit(monkeypatch):
-    import eval.metrics as metrics_module
+    import kbr.eval.metrics as metrics_module
 
     searches = {"plain": plain_cloud_distances, "tree order": metrics_module.cloud_distances}
     for name, pred, target, mask, K in _scenes():
@@ -260,7 +260,7 @@ def test_pointcloud_metrics_are_the_plain_query_bit_for_bit(monkeypatch):
 def test_cloud_distances_on_any_thread_count():
     from scipy.spatial import cKDTree
 
-    from eval.metrics import QUERY_CHUNK, cloud_distances, search_threads
+    from kbr.eval.metrics import QUERY_CHUNK, cloud_distances, search_threads
 
     rng = np.random.default_rng(9)
     a, b = rng.uniform(0, 3, (3 * QUERY_CHUNK + 5, 3)), rng.uniform(0, 3, (2 * QUERY_CHUNK, 3))

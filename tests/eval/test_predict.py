@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from eval.predict import (
+from kbr.eval.predict import (
     LOADERS,
     is_torchscript,
     list_images,
@@ -14,7 +14,7 @@ from eval.predict import (
     save_preds,
     write_viz,
 )
-from eval.viz import colourise
+from kbr.eval.viz import colourise
 
 torch = pytest.importorskip("torch")
 
@@ -83,7 +83,7 @@ def test_viz_side_by_side(tmp_path, scene):
 
 
 def test_viz_scales_each_map_to_its_own_percentiles(tmp_path, scene):
-    from eval.viz import disparity_range
+    from kbr.eval.viz import disparity_range
 
     # predictions between 3.9 and 6.3 span the whole colour map, not its top third
     disp = np.linspace(3.9, 6.3, 200, dtype=np.float32).reshape(10, 20)
@@ -98,7 +98,7 @@ def test_viz_scales_each_map_to_its_own_percentiles(tmp_path, scene):
 
 
 def test_quickstart_size_rule():
-    from eval.sizes import quickstart_size
+    from kbr.eval.sizes import quickstart_size
 
     # api/quickstart/run.py get_img_shape: 640 wide (landscape) or 384 high (portrait), int() then round to 32
     assert quickstart_size(50, 90) == (352, 640) and quickstart_size(90, 50) == (384, 224)
@@ -126,9 +126,9 @@ def test_folder_inputs_resize_as_the_quickstart(tmp_path, scene):
 def test_a_folder_of_mixed_sizes_predicts_each_at_its_own_size(tmp_path, tiny_model, scene):
     from typer.testing import CliRunner
 
-    from eval.runner import run_score
-    from eval.targets import save_targets
     from kbr import app
+    from kbr.eval.runner import run_score
+    from kbr.eval.targets import save_targets
 
     folder = tmp_path / "mixed"
     folder.mkdir()
@@ -155,7 +155,7 @@ def test_a_folder_of_mixed_sizes_predicts_each_at_its_own_size(tmp_path, tiny_mo
 
 
 def test_our_checkpoints_default_to_the_size_they_were_trained_at():
-    from eval.sizes import default_sizes, trained_size
+    from kbr.eval.sizes import default_sizes, trained_size
 
     img = np.zeros((480, 640, 3), np.uint8)
     assert default_sizes([img], (480, 640)) == [(480, 640)]  # NYUD-v2 as the authors predict it
@@ -166,7 +166,7 @@ def test_our_checkpoints_default_to_the_size_they_were_trained_at():
 
 
 def test_trained_size_reads_the_checkpoint_config(tmp_path):
-    from eval.sizes import trained_size
+    from kbr.eval.sizes import trained_size
 
     torch.save({"kbr_format": 1, "config": {"data": {"size": [64, 96]}}}, tmp_path / "best.pt")
     assert trained_size(tmp_path / "best.pt") == (64, 96)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from eval.score import EvalWarning, ScoreConfig, resize_to, score, score_item, valid_mask
-from eval.targets import Targets
+from kbr.eval.score import EvalWarning, ScoreConfig, resize_to, score, score_item, valid_mask
+from kbr.eval.targets import Targets
 
 
 def test_perfect_prediction_all_alignments(scene):
@@ -83,7 +83,7 @@ def test_degenerate_fit_is_scored_as_the_authors_and_flagged(scene):
 
 
 def test_kbr_lsqr_is_the_authors_normal_equations(scene):
-    from eval.align import fit_lsqr_kbr
+    from kbr.eval.align import fit_lsqr_kbr
 
     _, depth, K = scene
     pred = 1 / depth

@@ -5,8 +5,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from eval.render import to_csv, to_latex, to_markdown, write_table
-from eval.table import build_table, load_results, mean_rank, relative_improvement
+from kbr.eval.render import to_csv, to_latex, to_markdown, write_table
+from kbr.eval.table import build_table, load_results, mean_rank, relative_improvement
 
 
 def kbr_cli(*args):
@@ -150,7 +150,7 @@ def published(tmp_path):
 def test_published_results_map_onto_our_keys(published):
     import yaml
 
-    from eval.published import published_metrics
+    from kbr.eval.published import published_metrics
 
     m = published_metrics(yaml.safe_load(SYNS_TEST_BASE_042))
     assert m["abs_rel"] == 22.50625640315394 and m["delta_1.25"] == 69.11232140787827

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from eval.published import published_models
-from eval.render import to_markdown, write_table
-from eval.table import build_table, load_results
+from kbr.eval.published import published_models
+from kbr.eval.render import to_markdown, write_table
+from kbr.eval.table import build_table, load_results
 from tests.eval.test_table import ABLATION, kbr_cli, write
 
 BASELINES = Path(__file__).parent / "data" / "kbr_baselines_042.json"

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from eval.geometry import intrinsics
-from eval.targets import DATASETS, Targets, default_size, load_targets, save_targets, stack_padded, validate
+from kbr.eval.geometry import intrinsics
+from kbr.eval.targets import DATASETS, Targets, default_size, load_targets, save_targets, stack_padded, validate
 
 
 def test_roundtrip_with_relative_image_paths(tmp_path, scene):

@@ -9,9 +9,9 @@ import json
 import pytest
 import torch
 
+from kbr.train.config import ConfigError, load_config
+from kbr.train.trainer import build_run, fit, train_step
 from tests.helpers import tiny_cfg
-from train.config import ConfigError, load_config
-from train.trainer import build_run, fit, train_step
 
 
 def _grads(cfg: dict, batches: list[dict]) -> torch.Tensor:

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from train.araug import AR_RATIOS, ar_label, ar_plan, box_intrinsics, fit_pixels, plan_box, sample_crop
-from train.augment import FILL_MODES, RANDAUG_OPS, AugConfig, color_jitter, cutout, photometric, randaug_op
+from kbr.train.araug import AR_RATIOS, ar_label, ar_plan, box_intrinsics, fit_pixels, plan_box, sample_crop
+from kbr.train.augment import FILL_MODES, RANDAUG_OPS, AugConfig, color_jitter, cutout, photometric, randaug_op
 
 KBR_AR = AugConfig(araug=1.0, araug_ref=(384, 640))  # the kbr config's AR-Aug, always cropping
 
@@ -98,7 +98,7 @@ def test_araug_image_content_follows_K(tmp_path, box):
     # decode + crop + resize (train.data.load_image), for whole and fractional boxes alike.
     from PIL import Image
 
-    from train.data import load_image
+    from kbr.train.data import load_image
 
     K = torch.tensor([[[40.0, 0, 47.5], [0, 40.0, 31.5], [0, 0, 1]]])
     X = torch.tensor([0.325, 0.225, 2.0])  # projects onto pixel centre (54, 36)
@@ -193,7 +193,7 @@ def test_color_jitter_is_the_authors_colorjiggle():
 
 
 def test_randaug_draws_a_subset_without_replacement():
-    from train.augment import photometric_plan
+    from kbr.train.augment import photometric_plan
 
     cfg = AugConfig(jitter=0, randaug=1.0, cutout=0, randaug_ops=3)
     for seed in range(50):
@@ -202,7 +202,7 @@ def test_randaug_draws_a_subset_without_replacement():
 
 
 def test_cutout_fill_is_drawn_per_iteration(mini):
-    from train.data import DatasetSpec, SupportDataset
+    from kbr.train.data import DatasetSpec, SupportDataset
 
     ds = SupportDataset(DatasetSpec(mini, size=(48, 64)), aug=AugConfig(jitter=0, randaug=0, cutout=1.0, araug=0))
     for batch_seed in range(6):  # every sample of a batch has the batch's fill; batches differ

@@ -2,9 +2,9 @@ import pydantic
 import pytest
 import torch
 
-from train.checks import check_shape
-from train.config import ConfigError, DepthConfig, LossConfig, ModelConfig, load_config, parse_config
-from train.models.factory import build_depth_net
+from kbr.train.checks import check_shape
+from kbr.train.config import ConfigError, DepthConfig, LossConfig, ModelConfig, load_config, parse_config
+from kbr.train.models.factory import build_depth_net
 
 
 def test_check_shape_patterns():

@@ -63,8 +63,8 @@ def process_state() -> dict:
 
 def map_room(folder: Path) -> dict:
     """Render a small room with a known camera and run the real COLMAP intrinsics stage on it."""
-    from curate.intrinsics.estimate import IntrinsicsParams, IntrinsicsTask, estimate_video, read_frames
-    from eval.synth.room import render_room
+    from kbr.curate.intrinsics.estimate import IntrinsicsParams, IntrinsicsTask, estimate_video, read_frames
+    from kbr.eval.synth.room import render_room
 
     room = render_room(folder, n_frames=30, size=(320, 180), f=250.0, segment_len=30)
     rows, w, h = read_frames(room.root, room.dataset, room.video_id)
@@ -76,9 +76,9 @@ def child(mode: str, tmp: Path) -> dict:
     """One fresh process: optionally COLMAP, then a short `tiny` training. Returns what the test compares."""
     import torch
 
+    from kbr.train.export import load_depth_net
+    from kbr.train.trainer import fit
     from tests.helpers import make_dataset, tiny_cfg
-    from train.export import load_depth_net
-    from train.trainer import fit
 
     torch.ones(1 << 20).sum()  # torch's thread pool exists before COLMAP runs, as in a test session
     out = {"mode": mode}

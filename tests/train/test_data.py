@@ -6,13 +6,13 @@ import pytest
 import torch
 from PIL import Image
 
+from kbr.train.araug import fit_pixels
+from kbr.train.augment import AugConfig
+from kbr.train.config import load_config
+from kbr.train.data import DataError, DatasetSpec, SupportDataset, load_image
+from kbr.train.loader import MixedBatchSampler, MixedDataset, build_datasets, build_loader, collate, dataset_specs
+from kbr.train.trainer import fit
 from tests.helpers import make_dataset, tiny_cfg
-from train.araug import fit_pixels
-from train.augment import AugConfig
-from train.config import load_config
-from train.data import DataError, DatasetSpec, SupportDataset, load_image
-from train.loader import MixedBatchSampler, MixedDataset, build_datasets, build_loader, collate, dataset_specs
-from train.trainer import fit
 
 
 def _ds(path, **kw):
@@ -130,7 +130,7 @@ DOT = (652.0, 345.0)  # where the fixture's bright disc is, in stored pixels (ne
 
 def _jpeg_dataset(root, name, hw=(720, 1280), frames=8, videos=1):
     """A dataset of JPEG frames, a bright disc at ``DOT`` on grey, K = ``KST`` in the index."""
-    from curate.index import FRAMES, write_table
+    from kbr.curate.index import FRAMES, write_table
 
     H, W = hw
     yy, xx = np.mgrid[0:H, 0:W]

@@ -32,9 +32,9 @@ def _free_port() -> int:
 def _worker(rank: int, world: int, port: int, decoder: str, out: str) -> None:
     import torch.distributed as dist
 
-    from train.config import load_config
-    from train.distributed import wrap_ddp
-    from train.trainer import build_run, train_step
+    from kbr.train.config import load_config
+    from kbr.train.distributed import wrap_ddp
+    from kbr.train.trainer import build_run, train_step
 
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port), HF_HUB_OFFLINE="1")

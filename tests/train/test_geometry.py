@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from train.geometry import (
+from kbr.train.geometry import (
     crop_intrinsics,
     flip_intrinsics,
     intrinsics_matrix,

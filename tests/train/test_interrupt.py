@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from kbr.train.config import ConfigError, load_config, save_config
+from kbr.train.loader import dataset_specs
+from kbr.train.trainer import fit
 from tests.helpers import tiny_cfg
-from train.config import ConfigError, load_config, save_config
-from train.loader import dataset_specs
-from train.trainer import fit
 
 ROOT = Path(__file__).resolve().parents[2]
 

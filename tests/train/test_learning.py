@@ -25,20 +25,20 @@ import torch
 import torch.nn.functional as F
 from typer.testing import CliRunner
 
-from curate.cli import app as curate_app
-from eval.align import DegenerateAlignment, fit_lsqr
-from eval.metrics import depth_metrics
-from eval.predict import predict
-from eval.synth import corridor, slow_room
-from train.checkpoints import load_checkpoint
-from train.config import load_config, parse_config
-from train.data import load_image
-from train.export import load_depth_net
-from train.geometry import scale_intrinsics
-from train.models.depth import depth_to_disp
-from train.models.factory import build_pose_net
-from train.objective import KBRModel
-from train.trainer import fit
+from kbr.curate.cli import app as curate_app
+from kbr.eval.align import DegenerateAlignment, fit_lsqr
+from kbr.eval.metrics import depth_metrics
+from kbr.eval.predict import predict
+from kbr.eval.synth import corridor, slow_room
+from kbr.train.checkpoints import load_checkpoint
+from kbr.train.config import load_config, parse_config
+from kbr.train.data import load_image
+from kbr.train.export import load_depth_net
+from kbr.train.geometry import scale_intrinsics
+from kbr.train.models.depth import depth_to_disp
+from kbr.train.models.factory import build_pose_net
+from kbr.train.objective import KBRModel
+from kbr.train.trainer import fit
 
 REPO = Path(__file__).resolve().parents[2]
 STEPS = 300
@@ -237,7 +237,7 @@ def learning_check(tmp_path: Path, scene_name: str, seed: int = 0, given: str | 
     K = scene.K
     verdict = None
     if scene_name == "corridor":  # the demo's last act on the model just trained (issue 17)
-        from eval.demo_trained import run as demo_run
+        from kbr.eval.demo_trained import run as demo_run
 
         verdict = demo_run(tmp_path / "demo", data, tmp_path / "run")
         verdict = {"beats_constant": verdict["beats_constant"], "trained": verdict["trained"],

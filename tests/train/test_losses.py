@@ -2,7 +2,7 @@ import kornia
 import pytest
 import torch
 
-from train.losses import min_reprojection, photometric_error, resize_like, smoothness, ssim
+from kbr.train.losses import min_reprojection, photometric_error, resize_like, smoothness, ssim
 
 
 class TestSSIM:

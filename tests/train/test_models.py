@@ -1,11 +1,11 @@
 import pytest
 import torch
 
-from train.models.depth import depth_to_disp, disp_to_depth
-from train.models.dpt import ViTEncoder, dpt_hooks, interpolate_rel_pos_bias
-from train.models.encoders import N_SCALES
-from train.models.factory import count_params, create_depth_net, create_pose_net, format_param_counts, param_counts
-from train.objective import compute_loss
+from kbr.train.models.depth import depth_to_disp, disp_to_depth
+from kbr.train.models.dpt import ViTEncoder, dpt_hooks, interpolate_rel_pos_bias
+from kbr.train.models.encoders import N_SCALES
+from kbr.train.models.factory import count_params, create_depth_net, create_pose_net, format_param_counts, param_counts
+from kbr.train.objective import compute_loss
 
 
 def test_disp_to_depth_range():
@@ -126,8 +126,8 @@ def test_pose_heads_pool_after_the_convs():
 
 def test_linear_pose_head_is_a_linear_layer_on_the_pooled_feature():
     # tiny's head (issue 16): pool the squeezed map, then one linear layer per output; kbr keeps the conv heads
-    from train.config import ConfigError, load_config
-    from train.models.factory import build_pose_net
+    from kbr.train.config import ConfigError, load_config
+    from kbr.train.models.factory import build_pose_net
 
     torch.manual_seed(0)
     net = create_pose_net("resnet10t", head="linear").eval()

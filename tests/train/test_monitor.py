@@ -8,11 +8,11 @@ import shutil
 import pytest
 import torch
 
+from kbr.train.config import DepthConfig
+from kbr.train.models.factory import build_depth_net
+from kbr.train.monitor import CollapseMonitor, disparity_spread, validation_spread
+from kbr.train.trainer import fit
 from tests.helpers import make_dataset, tiny_cfg
-from train.config import DepthConfig
-from train.models.factory import build_depth_net
-from train.monitor import CollapseMonitor, disparity_spread, validation_spread
-from train.trainer import fit
 
 
 def test_disparity_spread_is_relative_and_zero_for_a_constant():
@@ -88,9 +88,9 @@ def test_fit_warns_in_the_log_and_the_summary(tmp_path):
 
 
 def test_a_collapse_after_an_init_pose_net_suggests_a_fresh_one(tmp_path, mini):
+    from kbr.train.start import collapse_hint, plan_start
+    from kbr.train.trainer import fit
     from tests.helpers import tiny_cfg
-    from train.start import collapse_hint, plan_start
-    from train.trainer import fit
 
     fit(tiny_cfg(), [mini], tmp_path / "a", device="cpu", max_steps=1, progress=False)
     both = plan_start(tiny_cfg(), tmp_path / "b", False, tmp_path / "a" / "last.pt")

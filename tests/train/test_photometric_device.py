@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
+from kbr.train.augment import AugConfig, apply_batch, apply_photometric, photometric, photometric_plan
+from kbr.train.data import DatasetSpec, SupportDataset
+from kbr.train.loader import build_loader, collate
+from kbr.train.trainer import fit
 from tests.helpers import tiny_cfg
-from train.augment import AugConfig, apply_batch, apply_photometric, photometric, photometric_plan
-from train.data import DatasetSpec, SupportDataset
-from train.loader import build_loader, collate
-from train.trainer import fit
 
 AUG = AugConfig(jitter=1.0, randaug=1.0, cutout=1.0, araug=0.7, araug_ref=(48, 64))
 

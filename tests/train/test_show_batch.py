@@ -4,10 +4,10 @@ import torch
 from PIL import Image
 from typer.testing import CliRunner
 
+from kbr.train.araug import box_intrinsics
+from kbr.train.cli import app
+from kbr.train.geometry import flip_intrinsics
 from tests.helpers import make_dataset
-from train.araug import box_intrinsics
-from train.cli import app
-from train.geometry import flip_intrinsics
 
 KEYS = {"video_id", "frame", "k", "src_hw", "crop_hw", "out_hw", "K", "augs"}
 

@@ -9,9 +9,9 @@ import sys
 import pytest
 import torch
 
+from kbr.train.runlog import LABEL_H, MIN_TILE_W, colourise, panel
+from kbr.train.trainer import fit
 from tests.helpers import tiny_cfg
-from train.runlog import LABEL_H, MIN_TILE_W, colourise, panel
-from train.trainer import fit
 
 
 def _events(folder):

@@ -8,12 +8,12 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from kbr.train import objective
+from kbr.train.config import ConfigError, list_configs, load_config
+from kbr.train.export import is_kbr_checkpoint, load_depth_net
+from kbr.train.schedule import lr_lambda
+from kbr.train.trainer import fit
 from tests.helpers import tiny_cfg
-from train import objective
-from train.config import ConfigError, list_configs, load_config
-from train.export import is_kbr_checkpoint, load_depth_net
-from train.schedule import lr_lambda
-from train.trainer import fit
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -99,7 +99,7 @@ def test_export_loader(mini, tmp_path):
     model = load_depth_net(path)
     y = model(torch.rand(1, 3, 48, 64))
     assert y.shape == (1, 1, 48, 64) and (y >= 0.01 - 1e-6).all() and (y <= 10 + 1e-5).all()
-    from eval.predict import LOADERS, load_model
+    from kbr.eval.predict import LOADERS, load_model
 
     LOADERS[:] = [x for x in LOADERS if x.name != "kbr"]  # an earlier test may have registered it
     try:  # eval finds the train loader by itself
@@ -109,7 +109,7 @@ def test_export_loader(mini, tmp_path):
 
 
 def test_cli(mini, tmp_path):
-    from train.cli import app
+    from kbr.train.cli import app
 
     r = CliRunner().invoke(app, ["fit", "--config", "tiny", "--data", str(mini), "--out", str(tmp_path / "c"),
                                  "--max-steps", "1", "--device", "cpu", "--no-progress", "--set", "data.workers=0",
@@ -128,7 +128,7 @@ def test_torchrun_two_processes_match_one(mini, tmp_path):
             "--set", "train.log_every=1", "--set", "aug.araug=0", "--set", "aug.cutout=0", "--set", "aug.randaug=0"]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                          "-m", "train", "fit", *args, "--out", str(tmp_path / "two")], env=env, cwd=ROOT,
+                          "-m", "kbr.train", "fit", *args, "--out", str(tmp_path / "two")], env=env, cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
     assert two.returncode == 0, two.stderr[-3000:]
     cfg = tiny_cfg(**{"train.log_every": 1, "aug.araug": 0, "aug.cutout": 0, "aug.randaug": 0})
@@ -155,7 +155,7 @@ def test_epoch_warmup_and_drop_follow_the_authors_schedule():
 
 
 def test_kbr_config_is_the_papers():
-    from train.schedule import param_groups
+    from kbr.train.schedule import param_groups
 
     kbr, pp = load_config("kbr"), load_config("kbr_pp")
     a, o = kbr.aug, kbr.optim

@@ -9,16 +9,16 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from kbr.train.config import load_config, save_config
+from kbr.train.runlog import RunLog
+from kbr.train.trainer import fit
 from tests.helpers import make_dataset, tiny_cfg
-from train.config import load_config, save_config
-from train.runlog import RunLog
-from train.trainer import fit
 
 TINY = ["--device", "cpu", "--no-progress"]
 
 
 def _train_cli(*args) -> object:
-    from train.cli import app
+    from kbr.train.cli import app
 
     return CliRunner().invoke(app, ["fit", *map(str, args)])
 
@@ -66,7 +66,7 @@ def test_train_frames_without_supports_keep_the_support_message(tmp_path):
 def test_index_tables_of_two_builds_are_refused(tmp_path):
     import pyarrow.parquet as pq
 
-    from curate.index import GENERATION
+    from kbr.curate.index import GENERATION
 
     data = make_dataset(tmp_path, "pair", videos=1, segments=1)
     frames = pq.read_table(data / "index" / "frames.parquet")

@@ -15,12 +15,12 @@ torch = pytest.importorskip("torch")
 timm = pytest.importorskip("timm")
 st = pytest.importorskip("safetensors.torch")
 
+from kbr.train.checkpoints import load_checkpoint, ours_to_lightning  # noqa: E402
+from kbr.train.config import ConfigError, DepthConfig, PoseConfig  # noqa: E402
+from kbr.train.models.factory import build_depth_net, build_pose_net, create_depth_net, create_pose_net  # noqa: E402
+from kbr.train.models.weights import sha256  # noqa: E402
+from kbr.train.trainer import fit  # noqa: E402
 from tests.helpers import REPO, tiny_cfg  # noqa: E402
-from train.checkpoints import load_checkpoint, ours_to_lightning  # noqa: E402
-from train.config import ConfigError, DepthConfig, PoseConfig  # noqa: E402
-from train.models.factory import build_depth_net, build_pose_net, create_depth_net, create_pose_net  # noqa: E402
-from train.models.weights import sha256  # noqa: E402
-from train.trainer import fit  # noqa: E402
 
 ENC = "resnet10t"
 PLANT, STEM = 0.0123, 0.5  # a block's conv and the 3-channel stem
@@ -94,7 +94,7 @@ def test_true_and_a_tag_come_from_the_cache_and_are_recorded(tmp_path, mini, mon
 
 def kbr_cli(*args, env=None, timeout=300):
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "kbr.py", *map(str, args)], cwd=REPO, capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "kbr", *map(str, args)], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout, env={**os.environ, **(env or {})})
     return proc, time.perf_counter() - t0
 
@@ -227,7 +227,7 @@ def test_init_nets_picks_which_nets_the_checkpoint_fills(tmp_path, mini, capsys)
 def test_init_nets_names_the_choices(tmp_path, mini):
     from typer.testing import CliRunner
 
-    from train.cli import app
+    from kbr.train.cli import app
 
     fit(tiny_cfg(**STILL), [mini], tmp_path / "a", device="cpu", max_steps=1, progress=False)
     r = CliRunner().invoke(app, ["fit", "--config", "tiny", "--data", str(mini), "--out", str(tmp_path / "r"),

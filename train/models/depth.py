@@ -12,11 +12,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from train.checks import check_shape
-from train.config import DepthConfig
-from train.models.dpt import DPTDecoder, ViTEncoder
-from train.models.encoders import IMAGENET_MEAN, IMAGENET_STD, N_SCALES, timm_encoder
-from train.sections import default_of
+from kbr.train.checks import check_shape
+from kbr.train.config import DepthConfig
+from kbr.train.models.dpt import DPTDecoder, ViTEncoder
+from kbr.train.models.encoders import IMAGENET_MEAN, IMAGENET_STD, N_SCALES, timm_encoder
+from kbr.train.sections import default_of
 
 
 def disp_to_depth(disp: torch.Tensor, min_depth: float = default_of(DepthConfig, "min_depth"),

@@ -10,9 +10,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from train.checks import check_shape
-from train.config import ConfigError
-from train.models.encoders import N_SCALES, check_encoder
+from kbr.train.checks import check_shape
+from kbr.train.config import ConfigError
+from kbr.train.models.encoders import N_SCALES, check_encoder
 
 
 def dpt_hooks(depth: int) -> tuple[int, int, int, int]:
@@ -94,7 +94,7 @@ class ViTEncoder(nn.Module):
         import timm
         from timm.models.beit import Beit
 
-        from train.models.weights import timm_args
+        from kbr.train.models.weights import timm_args
 
         check_encoder(name)
         if readout not in ("project", "ignore"):

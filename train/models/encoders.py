@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch.nn as nn
 
-from train.config import ConfigError, ModelConfig
+from kbr.train.config import ConfigError, ModelConfig
 
 N_SCALES = 4  # disparity outputs of every depth decoder: full, 1/2, 1/4, 1/8 resolution
 # Every net's input standardisation, whatever its encoder's own pretrained_cfg says (BEiT's is 0.5 / 0.5): the
@@ -58,7 +58,7 @@ def timm_encoder(name: str, pretrained: bool | str, in_chans: int = 3, **kwargs)
     """
     import timm
 
-    from train.models.weights import timm_args
+    from kbr.train.models.weights import timm_args
 
     check_encoder(name)
     model_name, weights = timm_args(name, pretrained)

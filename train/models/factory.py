@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import torch.nn as nn
 
-from train.config import DepthConfig, PoseConfig
-from train.models.depth import DepthNet
-from train.models.pose import PoseNet
-from train.sections import default_of
+from kbr.train.config import DepthConfig, PoseConfig
+from kbr.train.models.depth import DepthNet
+from kbr.train.models.pose import PoseNet
+from kbr.train.sections import default_of
 
 
 def create_depth_net(encoder: str, decoder: str = default_of(DepthConfig, "decoder"), pretrained: bool | str = False,

@@ -6,11 +6,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from train.checks import check_shape
-from train.config import ConfigError, PoseConfig
-from train.geometry import intrinsics_matrix, pose_vec_to_mat
-from train.models.encoders import IMAGENET_MEAN, IMAGENET_STD, timm_encoder
-from train.sections import default_of
+from kbr.train.checks import check_shape
+from kbr.train.config import ConfigError, PoseConfig
+from kbr.train.geometry import intrinsics_matrix, pose_vec_to_mat
+from kbr.train.models.encoders import IMAGENET_MEAN, IMAGENET_STD, timm_encoder
+from kbr.train.sections import default_of
 
 
 def _pose_head(ch: int, cout: int, kind: str = default_of(PoseConfig, "head")) -> nn.Sequential:

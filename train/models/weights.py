@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlparse
 
-from train.config import ConfigError
+from kbr.train.config import ConfigError
 
 SUFFIXES = (".safetensors", ".pth", ".bin")
 FOLDER_FILES = ("model.safetensors", "pytorch_model.bin", "pytorch_model.pth", "model.pth")  # timm's order

@@ -31,11 +31,11 @@ def _missing(name: str, module: str):
 
 for _name, _help in GROUPS:
     try:
-        _sub = importlib.import_module(f"{_name}.cli").app
+        _sub = importlib.import_module(f"kbr.{_name}.cli").app
     except ModuleNotFoundError as e:
-        if e.name in (f"{_name}.cli", _name):
+        if e.name in (f"kbr.{_name}.cli", f"kbr.{_name}"):
             continue  # the package has no CLI (yet)
-        if (e.name or "").split(".")[0] in ("curate", "train", "eval"):
+        if (e.name or "").split(".")[0] == "kbr":
             raise  # our own bug, not a missing extra
         app.command(_name, help=f"{_help} (not installed)", context_settings={
             "allow_extra_args": True, "ignore_unknown_options": True})(_missing(_name, e.name or "?"))
@@ -47,6 +47,3 @@ def main() -> None:
     """Run the ``kbr`` command line."""
     app()
 
-
-if __name__ == "__main__":
-    main()
