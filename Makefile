@@ -6,7 +6,7 @@ JOBS   ?= 2
 ROOT   ?= data
 CURATE ?=
 
-.PHONY: setup demo test dataset cribstv import train eval bench lint clean-demo
+.PHONY: setup demo test test-learning dataset cribstv import train eval bench lint clean-demo
 
 setup: $(VENV)/.installed
 
@@ -33,9 +33,14 @@ demo: setup
 	$(BIN)/kbr train fit --config tiny --data demo/data/corridor --out demo/runs/tiny --max-steps 300
 	$(BIN)/python -m kbr.eval.demo_trained demo/eval_trained --data demo/data/corridor --run demo/runs/tiny
 
+# The everyday tier: ruff, the docs check and every test but the learning checks (about 10 minutes on 2 cores).
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not learning"
+
+# The learning checks: tiny trained on rendered scenes with exact depth, held to bounds on held-out AbsRel.
+test-learning: setup
+	$(BIN)/python -m pytest -q -m learning
 
 # The real SlowTV: 40 YouTube videos (~1.7M frames at 1280x720, about 200 GB of JPEGs).
 dataset: setup

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 torch = pytest.importorskip("torch")
 F = torch.nn.functional
 
-from kbr import app  # noqa: E402
+from kbr.cli import app  # noqa: E402
 from kbr.train.checkpoints import is_lightning_checkpoint, load_checkpoint, ours_to_lightning  # noqa: E402
 from kbr.train.models.factory import create_depth_net  # noqa: E402
 

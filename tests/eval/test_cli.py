@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from kbr import app
+from kbr.cli import app
 from kbr.eval.demo import noisy_prediction
 from kbr.eval.predict import save_preds
 from kbr.eval.targets import save_targets

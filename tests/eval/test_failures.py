@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from kbr import app
+from kbr.cli import app
 from kbr.eval.predict import save_preds
 from kbr.eval.targets import save_targets
 

@@ -14,7 +14,7 @@ DATE, DRIVE, FRAME = "2011_09_26", "2011_09_26_drive_0002_sync", 69
 
 
 def kbr_cli(*args):
-    from kbr import app
+    from kbr.cli import app
 
     result = CliRunner().invoke(app, [str(a) for a in args])
     return result.exit_code, result.output

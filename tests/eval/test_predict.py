@@ -126,7 +126,7 @@ def test_folder_inputs_resize_as_the_quickstart(tmp_path, scene):
 def test_a_folder_of_mixed_sizes_predicts_each_at_its_own_size(tmp_path, tiny_model, scene):
     from typer.testing import CliRunner
 
-    from kbr import app
+    from kbr.cli import app
     from kbr.eval.runner import run_score
     from kbr.eval.targets import save_targets
 
@@ -175,7 +175,7 @@ def test_trained_size_reads_the_checkpoint_config(tmp_path):
 def test_predict_viz_range_option(tmp_path, tiny_model, scene_dir):
     from typer.testing import CliRunner
 
-    from kbr import app
+    from kbr.cli import app
 
     args = ["eval", "predict", str(tiny_model), str(scene_dir[0]), "--out", str(tmp_path / "p.npz"), "--viz",
             str(tmp_path / "viz")]

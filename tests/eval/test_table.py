@@ -10,7 +10,7 @@ from kbr.eval.table import build_table, load_results, mean_rank, relative_improv
 
 
 def kbr_cli(*args):
-    from kbr import app
+    from kbr.cli import app
 
     result = CliRunner().invoke(app, [str(a) for a in args])
     return result.exit_code, result.output

@@ -40,6 +40,7 @@ from kbr.train.models.factory import build_pose_net
 from kbr.train.objective import KBRModel
 from kbr.train.trainer import fit
 
+pytestmark = pytest.mark.learning  # the learning tier: make test-learning
 REPO = Path(__file__).resolve().parents[2]
 STEPS = 300
 # Trained AbsRel at most RATIO x the best constant depth's, and a held-out disparity spread (std / mean) of at least

@@ -152,7 +152,7 @@ def test_resuming_with_another_learning_rate_or_warm_up_is_refused(mini, done, o
 
 
 def test_best_is_small_and_predicts(mini, done, tmp_path):
-    from kbr import app
+    from kbr.cli import app
 
     run, _ = done
     best, last = run / "best.pt", run / "last.pt"

@@ -1,0 +1,285 @@
+"""Frame stage: decode one video, keep the 100-of-250 ticks of its 10-FPS grid, write only those images.
+
+One call handles one video and returns a status value instead of raising (``ok``, ``too_short``,
+``corrupt``). Its outputs under ``frames/<video_id>/`` are
+
+- ``<segment:04d>/<frame:07d>.jpg`` (or ``.png``): the kept images, each written by temporary name and
+  rename;
+- ``_frames.parquet``: one row per kept image (`FRAME_PART` schema), also written atomically;
+- ``_done.json``: written last, the commit marker holding the parameters the images were made with.
+
+A run killed at any point leaves no marker for the video it was working on, and the next run redoes
+that video from scratch. A video whose marker matches the current parameters is skipped only after
+`verify`: its part file reads and every image it lists exists with non-zero size; otherwise that video
+alone is redone and the result says why (``repaired``). The marker also keeps the run's options by name
+(`params_options`), so a run with other options can say which ones differ before anything is deleted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from kbr.curate.index import FRAME_PART
+from kbr.curate.sampling import exact, grid_window, kept_blocks, shot_blocks
+from kbr.curate.status import OK, RERUN, StageResult
+from kbr.curate.util import TMP_MARK, atomic_write_json, commit, fsync_dir, read_json, tmp_name
+from kbr.curate.video import VideoError, duration, sample_displayed, upright, upright_size
+
+DONE = "_done.json"
+PART = "_frames.parquet"
+FAILED = "_failed.json"  # the last extraction failed (damaged source): the committed frames beside it are kept
+DAMAGED = "_damaged.json"  # images that do not decode (`kbr curate verify`): the video is redone by the next run
+
+
+@dataclass(frozen=True)
+class FrameParams:
+    """Everything that changes which images are written; a change re-extracts the video.
+
+    ``kind="slowtv"`` keeps `keep` of every `every` grid frames after the trims; ``kind="cribstv"`` keeps
+    every grid frame inside each of `shots` (``(scene, start_s, end_s)``, the kept shots), no trim.
+    """
+
+    kind: str = "slowtv"
+    fps: str = "10"
+    keep: int = 100
+    every: int = 250
+    trim_start_s: str = "300"
+    trim_end_s: str = "300"
+    image_format: str = "jpg"
+    jpeg_quality: int = 95
+    png_compress_level: int = 3
+    shots: tuple[tuple[int, float, float], ...] = ()
+    shot_margin_s: float = 0.1
+    source_sha256: str = ""
+
+    def key(self) -> str:
+        """Short hex fingerprint of every field."""
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+# FrameParams fields a user sets by option, per kind (shots and source_sha256 follow from the data, not options)
+OPTION_FIELDS = {
+    "slowtv": ("kind", "fps", "keep", "every", "trim_start_s", "trim_end_s", "image_format", "jpeg_quality",
+               "png_compress_level"),
+    "cribstv": ("kind", "fps", "image_format", "jpeg_quality", "png_compress_level", "shot_margin_s"),
+}
+
+
+def params_options(params: dict) -> dict[str, str]:
+    """The option-set fields of a `FrameParams` (as `asdict` gives it, or as a marker stores it), as text."""
+    fields = OPTION_FIELDS.get(params.get("kind", "slowtv"), OPTION_FIELDS["slowtv"])
+    return {k: str(params[k]) for k in fields if k in params}
+
+
+@dataclass(frozen=True)
+class FrameTask:
+    """One video's frame job. `out_dir` is ``<root>/<dataset>/frames/<video_id>``."""
+
+    video_id: str
+    source: Path
+    root: Path
+    out_dir: Path
+    params: FrameParams
+    seek: bool = True
+    min_seek_gap_s: float = 5.0
+    encode_threads: int = 2
+    options: tuple[tuple[str, str], ...] = ()  # the run's options by name, kept in the marker (`params_options`)
+
+
+def verify(out_dir: Path, root: Path, done: dict | None = None) -> tuple[pa.Table | None, str | None]:
+    """Check one video's committed frames: the part file reads and every image it lists is there, non-empty.
+
+    One ``stat`` per image, nothing is decoded.
+
+    Args:
+        out_dir: ``<root>/<dataset>/frames/<video_id>``.
+        root: the data root (the part file's paths are relative to it).
+        done: the video's marker; its ``n_frames`` must match the part file's rows.
+
+    Returns:
+        ``(part table, None)`` when everything checks, else ``(None, what is wrong)`` in one line.
+    """
+    try:
+        part = pq.read_table(out_dir / PART)
+    except FileNotFoundError:
+        return None, f"{PART} is missing"
+    except (OSError, pa.ArrowException) as e:
+        why = (str(e).strip().splitlines() or [""])[0].replace(str(out_dir / PART), PART)[:200]
+        return None, f"{PART} is unreadable ({type(e).__name__}: {why})"
+    if missing := [n for n in FRAME_PART.names if n not in part.column_names]:
+        return None, f"{PART} lacks the columns {', '.join(missing)}"
+    if done is not None and part.num_rows != done.get("n_frames"):
+        return None, f"{PART} lists {part.num_rows} images, {DONE} says {done.get('n_frames')}"
+    damaged = read_json(out_dir / DAMAGED)
+    if isinstance(damaged, dict) and damaged.get("images"):
+        bad = damaged["images"]
+        return None, f"{len(bad)} of {part.num_rows} images do not decode (first: {bad[0]}; `kbr curate verify`)"
+    bad = []
+    for rel in part.column("path").to_pylist():
+        try:
+            if os.stat(Path(root) / rel).st_size > 0:
+                continue
+        except (OSError, TypeError):
+            pass
+        bad.append(rel)
+    if bad:
+        return None, f"{len(bad)} of {part.num_rows} images missing or empty (first: {bad[0]})"
+    return part, None
+
+
+def _encode(frame, path: Path, params: FrameParams) -> None:
+    """RGB-convert, turn upright (display rotation) and encode one frame (in a worker thread, beside the decoder)."""
+    img = upright(frame)
+    tmp = tmp_name(path)
+    if params.image_format == "png":
+        img.save(tmp, format="PNG", compress_level=params.png_compress_level)
+    else:
+        img.save(tmp, format="JPEG", quality=params.jpeg_quality)
+    tmp.replace(path)
+
+
+def _write_images(task: FrameTask, dest: Path, info: dict | None = None) -> list[dict]:
+    """Write the kept images under `dest` (the staging folder); the rows name them where they will be."""
+    p = task.params
+    fps = exact(p.fps)
+    if p.kind == "cribstv":
+        blocks = shot_blocks(list(p.shots), fps, p.shot_margin_s)
+    else:
+        window = grid_window(duration(task.source), exact(p.trim_start_s), exact(p.trim_end_s), fps)
+        blocks = kept_blocks(window, fps, p.keep, p.every)
+    rows: list[dict] = []
+    in_flight: deque[Future] = deque()
+    made_dirs: set[int] = set()
+    with ThreadPoolExecutor(max_workers=max(1, task.encode_threads)) as pool:
+        try:
+            for tick, t_src, frame in sample_displayed(task.source, blocks, seek=task.seek,
+                                                      min_seek_gap_s=task.min_seek_gap_s, info=info):
+                seg_dir = dest / f"{tick.segment:04d}"
+                if tick.segment not in made_dirs:
+                    seg_dir.mkdir(parents=True, exist_ok=True)
+                    made_dirs.add(tick.segment)
+                path = seg_dir / f"{tick.frame:07d}.{p.image_format}"
+                in_flight.append(pool.submit(_encode, frame, path, p))
+                while len(in_flight) > 4 * max(1, task.encode_threads):
+                    in_flight.popleft().result()
+                width, height = upright_size(frame)  # as stored: turned the way a player shows it
+                final = task.out_dir / seg_dir.name / path.name
+                rows.append({"video_id": task.video_id, "segment": tick.segment, "frame": tick.frame,
+                             "time_s": float(t_src), "path": final.relative_to(task.root).as_posix(),
+                             "width": width, "height": height})
+        finally:
+            for fut in in_flight:
+                fut.result()
+    return rows
+
+
+def staging(out_dir: Path) -> Path:
+    """Where a video's frames are extracted before they replace ``out_dir`` (``frames/.tmp-<video_id>``)."""
+    return out_dir.with_name(f"{TMP_MARK}{out_dir.name}")
+
+
+def _swap(stage: Path, out_dir: Path) -> None:
+    """Put the complete extraction `stage` in place of `out_dir` (two renames; the old folder goes after)."""
+    trash = out_dir.with_name(f"{TMP_MARK}old-{out_dir.name}")
+    shutil.rmtree(trash, ignore_errors=True)
+    if out_dir.exists():
+        os.replace(out_dir, trash)
+    os.replace(stage, out_dir)
+    fsync_dir(out_dir.parent)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+def _commit(stage: Path, task: FrameTask, rows: list[dict], marker: dict) -> None:
+    """Write the part file and then the marker into `stage`, and swap it in."""
+    tmp = tmp_name(stage / PART)
+    pq.write_table(pa.Table.from_pylist(rows, schema=FRAME_PART), tmp)
+    commit(tmp, stage / PART)
+    atomic_write_json(stage / DONE, marker)
+    _swap(stage, task.out_dir)
+
+
+def _kept_earlier(done: dict | None) -> int:
+    """How many committed images a failed extraction must leave in place (0: none)."""
+    return int(done.get("n_frames") or 0) if done and done.get("status") == OK else 0
+
+
+def extract_video(task: FrameTask) -> StageResult:
+    """Run the frame stage for one video. Returns ``{video_id, status, error, n_frames, cached, repaired}``.
+
+    ``repaired`` is None, or why the committed frames could not be reused (`verify`) and were redone.
+    A fresh extraction also returns (and keeps in the marker) ``ts_repaired``: whether the decoder's
+    timestamps were out of order and repaired (`curate.video`; None unless ``ok``).
+    The caller decides whether other parameters may replace committed frames (`curate.pipeline` asks the
+    user first); here a marker with another key is simply redone.
+
+    Frames are extracted into `staging` and swapped in only when the extraction ended (ok, too short, no
+    shots): a source found damaged (``corrupt``) or a full disk (``io_error``) leaves the committed frames
+    as they were, and the failure is kept beside them in ``_failed.json`` (`FAILED`) for the index to report.
+    """
+    result = {"video_id": task.video_id, "status": "ok", "error": None, "n_frames": 0, "cached": False,
+              "repaired": None}
+    key = task.params.key()
+    stage = staging(task.out_dir)
+    staged = read_json(stage / DONE)
+    if isinstance(staged, dict) and staged.get("key") == key:  # complete, killed before the swap
+        _swap(stage, task.out_dir)
+    done = read_json(task.out_dir / DONE)
+    done = done if isinstance(done, dict) and "status" in done else None
+    if done and done.get("key") == key and done["status"] not in RERUN:
+        cached = {**result, **{k: done.get(k) for k in ("status", "error", "n_frames")}, "cached": True}
+        if done["status"] != OK:
+            return cached
+        _, problem = verify(task.out_dir, task.root, done)
+        if problem is None:
+            return cached
+        result["repaired"] = problem
+    elif done is None and (task.out_dir / PART).exists():
+        result["repaired"] = f"{DONE} is missing or unreadable"
+    shutil.rmtree(stage, ignore_errors=True)  # what a killed run left
+    info: dict = {}  # ts_repaired: whether the decoder's timestamps needed repair (curate.video)
+    try:
+        stage.mkdir(parents=True)
+        rows = _write_images(task, stage, info)
+        if not rows and task.params.kind == "cribstv":
+            result.update(status="no_shots", error="no shot passed the filters")
+        elif not rows:
+            result.update(status="too_short", error="no frame left after trimming "
+                          f"{task.params.trim_start_s} s + {task.params.trim_end_s} s"
+                          + ("; try --trim-s 0"  # a short clip under SlowTV's 300 s trims
+                             if float(task.params.trim_start_s) + float(task.params.trim_end_s) > 0 else ""))
+    except VideoError as e:
+        result.update(status="corrupt", error=str(e))
+        rows = []
+    except OSError as e:  # disk full, permissions: not the video's fault, so not cached
+        shutil.rmtree(stage, ignore_errors=True)
+        return {**result, "status": "io_error", "error": f"{type(e).__name__}: {e}"}
+    if result["status"] == "corrupt" and (n := _kept_earlier(done)):
+        shutil.rmtree(stage, ignore_errors=True)
+        result["error"] += (f" (the source is damaged; the {n} frames extracted earlier are kept in "
+                            f"frames/{task.video_id} until it is restored or replaced)")
+        try:
+            atomic_write_json(task.out_dir / FAILED, {"key": key, **result})
+        except OSError:
+            pass  # the result row says it all the same
+        return result
+    if result["status"] != OK:
+        rows = []
+    result["n_frames"] = len(rows)
+    result["ts_repaired"] = info.get("ts_repaired") if result["status"] == OK else None
+    options = dict(task.options) or params_options(asdict(task.params))
+    try:
+        _commit(stage, task, rows, {"key": key, "params": asdict(task.params), "options": options, **result})
+    except OSError as e:
+        shutil.rmtree(stage, ignore_errors=True)
+        return {**result, "status": "io_error", "error": f"{type(e).__name__}: {e}", "n_frames": 0}
+    return result

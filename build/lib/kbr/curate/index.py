@@ -1,0 +1,219 @@
+"""Parquet schemas of the curated indexes (the contract `train/` reads) and their atomic writer.
+
+Only pyarrow is imported here, so ``import curate.index`` is cheap for the training side.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+SCHEMA_VERSION = "1"
+
+# Per-video part written by the frame stage; the index stage adds the manifest and split columns.
+FRAME_PART = pa.schema([
+    ("video_id", pa.string()),
+    ("segment", pa.int32()),
+    ("frame", pa.int64()),
+    ("time_s", pa.float64()),
+    ("path", pa.string()),
+    ("width", pa.int32()),
+    ("height", pa.int32()),
+])
+
+FRAMES = pa.schema([
+    ("dataset", pa.string()),
+    ("video_id", pa.string()),
+    ("category", pa.string()),
+    ("subcategory", pa.string()),
+    ("segment", pa.int32()),
+    ("frame", pa.int64()),
+    ("time_s", pa.float64()),
+    ("path", pa.string()),
+    ("width", pa.int32()),
+    ("height", pa.int32()),
+    ("split", pa.string()),
+    ("fx", pa.float64()),
+    ("fy", pa.float64()),
+    ("cx", pa.float64()),
+    ("cy", pa.float64()),
+    ("k1", pa.float64()),  # lens distortion (COLMAP's, normalised coordinates); never folded into K
+    ("k2", pa.float64()),
+    ("p1", pa.float64()),
+    ("p2", pa.float64()),
+])
+
+VIDEOS = pa.schema([
+    ("video_id", pa.string()),
+    ("seq", pa.string()),
+    ("url", pa.string()),
+    ("path", pa.string()),
+    ("category", pa.string()),
+    ("subcategory", pa.string()),
+    ("status", pa.string()),
+    ("error", pa.string()),
+    ("attempts", pa.int32()),
+    ("duration_s", pa.float64()),
+    ("fps", pa.float64()),
+    ("width", pa.int32()),
+    ("height", pa.int32()),
+    ("vcodec", pa.string()),
+    ("format_id", pa.string()),
+    ("bytes", pa.int64()),
+    ("sha256", pa.string()),
+    ("downloader_version", pa.string()),
+    ("trim_start_s", pa.float64()),
+    ("trim_end_s", pa.float64()),
+    ("n_frames", pa.int64()),
+    ("fx", pa.float64()),
+    ("fy", pa.float64()),
+    ("cx", pa.float64()),
+    ("cy", pa.float64()),
+    ("k1", pa.float64()),
+    ("k2", pa.float64()),
+    ("p1", pa.float64()),
+    ("p2", pa.float64()),
+    ("camera_model", pa.string()),
+    ("k_source", pa.string()),  # colmap, default or null
+    ("k_status", pa.string()),  # the intrinsics stage's outcome (ok or why COLMAP was not accepted)
+    ("k_error", pa.string()),
+    ("k_registered", pa.int32()),
+    ("ts_repaired", pa.bool_()),  # the decoder's timestamps were out of order and repaired (null: not extracted)
+])
+
+# CribsTV: one row per detected shot, kept or not, with the measurements behind its verdict.
+SCENES = pa.schema([
+    ("video_id", pa.string()),
+    ("scene", pa.int32()),
+    ("start_s", pa.float64()),
+    ("end_s", pa.float64()),
+    ("n_frames", pa.int64()),
+    ("keep", pa.bool_()),
+    ("reject_reason", pa.string()),  # short, static, blur, zoom, manual or null
+    ("note", pa.string()),  # the reviewer's reason from the rejects file
+    ("split", pa.string()),  # train / val for kept shots
+    ("thumbnail", pa.string()),  # first-frame thumbnail, relative to the data root
+    ("motion_px", pa.float64()),
+    ("zoom_ratio", pa.float64()),
+    ("zoom_inliers", pa.float64()),
+    ("sharpness", pa.float64()),
+    ("hint", pa.string()),  # a long shot: where a cut may have been missed and the --threshold to try
+])
+
+SPLITS = ("train", "val", "gap")
+
+
+def index_dir(root: Path, dataset: str) -> Path:
+    """The index folder of one curated dataset: ``<root>/<dataset>/index``."""
+    return Path(root) / dataset / "index"
+
+
+def write_table(table: pa.Table, path: Path) -> None:
+    """Write `table` to `path` by temporary name, fsync and rename, then fsync the folder.
+
+    Readers never see a half-written file, and after a power loss `path` is the old table or the new one.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    try:
+        pq.write_table(table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                                      b"kbr_schema_version": SCHEMA_VERSION.encode()}), tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except BaseException:  # a full disk: no (zero-byte) temporary file stays behind
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)  # the rename itself
+
+
+GENERATION = b"kbr_index_generation"  # schema metadata: one id shared by the tables of one index build
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:  # (curate.util.fsync_dir; not imported, so this module needs pyarrow alone)
+        dfd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(dfd)
+    except OSError:
+        pass
+    finally:
+        os.close(dfd)
+
+
+def write_index(folder: Path, tables: dict[str, pa.Table], extra: dict[str, bytes] | None = None) -> str:
+    """Write the tables of one index build (``{"videos": t, "frames": t, ...}``) as a pair: all of them or none.
+
+    Every table (and each `extra` file, e.g. ``config.json``) is written to a temporary name and fsync'ed
+    first; only when all are on disk are they renamed into place. A full disk (or any error) while writing
+    leaves the previous files untouched and no temporary file behind. Each table carries the build's id in
+    its schema metadata (`GENERATION`), so a reader can tell a matched pair (`index_problem`).
+
+    Returns:
+        The build's generation id.
+    """
+    import uuid
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    generation = uuid.uuid4().hex
+    done: list[tuple[Path, Path]] = []
+    try:
+        for name, table in tables.items():
+            tmp = folder / f".tmp-{os.getpid()}-{name}.parquet"
+            done.append((tmp, folder / f"{name}.parquet"))
+            meta = {**(table.schema.metadata or {}), b"kbr_schema_version": SCHEMA_VERSION.encode(),
+                    GENERATION: generation.encode()}
+            pq.write_table(table.replace_schema_metadata(meta), tmp)
+        for name, data in (extra or {}).items():
+            tmp = folder / f".tmp-{os.getpid()}-{name}"
+            done.append((tmp, folder / name))
+            with open(tmp, "wb") as f:
+                f.write(data)
+        for tmp, _ in done:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+    except BaseException:
+        for tmp, _ in done:
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, path in done:
+        os.replace(tmp, path)
+    _fsync_dir(folder)
+    return generation
+
+
+def index_problem(root: Path, dataset: str) -> str | None:
+    """None when the index tables of a dataset belong to one build (or predate build ids), else why not."""
+    folder = index_dir(root, dataset)
+    seen = {}
+    for name in ("videos", "frames", "scenes"):
+        if (folder / f"{name}.parquet").is_file():
+            meta = pq.read_schema(folder / f"{name}.parquet").metadata or {}
+            seen[name] = meta.get(GENERATION)
+    ids = {g for g in seen.values() if g is not None}
+    if len(ids) > 1 or (ids and None in seen.values()):
+        return (f"{folder}: {', '.join(f'{n}.parquet' for n in seen)} come from different index builds (a run "
+                "was killed while renaming them): run `kbr curate index` to rebuild them")
+    return None
+
+
+def read_frames(root: Path, dataset: str) -> pa.Table:
+    """The frames index of one curated dataset."""
+    return pq.read_table(index_dir(root, dataset) / "frames.parquet")
+
+
+def read_videos(root: Path, dataset: str) -> pa.Table:
+    """The videos index of one curated dataset."""
+    return pq.read_table(index_dir(root, dataset) / "videos.parquet")

@@ -1,0 +1,3 @@
+from kbr.eval.cli import app
+
+app()

@@ -1,0 +1,282 @@
+"""``kbr eval``: convert benchmarks, export predictions, score them, and build tables.
+
+Exit status: 0 on success, 2 on invalid input (a bad option, a missing or malformed file).
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from kbr.eval.metrics import CLOUD_MAX_POINTS
+from kbr.eval.protocol import DEFAULT_PROTOCOL
+from kbr.eval.runner import run_predict, run_score
+
+app = typer.Typer(help="Score depth models zero-shot: convert -> predict -> score -> table.", no_args_is_help=True,
+                  add_completion=False)
+
+Out = Annotated[Path, typer.Option("--out", "-o", help="output file")]
+Size = Annotated[str | None, typer.Option("--size", help="network input HxW (default: the dataset's KBR size; for a "
+                                          "folder the authors' quickstart rule: 640 wide, or 384 high if portrait)")]
+Protocol = Annotated[str, typer.Option("--protocol", help="kbr: the published KBR pipeline, quirks included; "
+                                       "corrected: the quirks fixed (see the README's protocol table; where the "
+                                       "authors' KITTI Eigen differs from monodepth2's: docs/evaluation.md)")]
+
+
+def _fail(msg: str) -> typer.Exit:
+    typer.echo(f"error: {msg}", err=True)
+    return typer.Exit(2)
+
+
+def _parse_size(size: str | None) -> tuple[int, int] | None:
+    if size is None:
+        return None
+    try:
+        h, w = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise _fail(f"--size {size!r}: expected HxW, e.g. 192x640") from None
+    if h <= 0 or w <= 0:
+        raise _fail(f"--size {size!r}: must be positive")
+    return h, w
+
+
+def _parse_range(spec: str | None) -> tuple[float, float] | None:
+    if spec is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in spec.split(":"))
+    except ValueError:
+        raise _fail(f"--viz-range {spec!r}: expected LO:HI, e.g. 0:0.5") from None
+    if not hi > lo:
+        raise _fail(f"--viz-range {spec!r}: HI must exceed LO")
+    return lo, hi
+
+
+@app.command("predict")
+def predict_cmd(
+    ckpt: Annotated[Path, typer.Argument(help="the model: a `kbr train` checkpoint (best.pt or last.pt), the KBR "
+                                         "authors' Lightning checkpoint (kbr.ckpt), or a TorchScript file that maps "
+                                         "(B,3,H,W) RGB in [0,1] to (B,1,H,W) or (B,H,W) disparity")],
+    input_: Annotated[Path, typer.Argument(metavar="INPUT", help="folder of images (sorted by name) or a targets "
+                                           "NPZ holding 'images'")],
+    out: Out = Path("preds.npz"),
+    size: Size = None,
+    viz: Annotated[Path | None, typer.Option("--viz", help="write input | colourised disparity | colour bar PNGs "
+                                             "here; each image on its own 5th-95th percentile")] = None,
+    viz_range: Annotated[str | None, typer.Option("--viz-range", metavar="LO:HI", help="one fixed disparity range "
+                                                  "for every --viz image, e.g. 0:0.5")] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 8,
+    device: Annotated[str, typer.Option("--device", help="auto (a GPU when there is one), cpu or cuda[:N]")] = "auto",
+) -> None:
+    """Predict depth for a folder of images (or a targets NPZ's images): writes OUT with 'pred' (N, h, w).
+
+    'pred' is the model's scaled disparity at the network input size; `kbr eval score` resizes and aligns it.
+    """
+    try:
+        run_predict(ckpt, input_, out, _parse_size(size), viz, batch_size, device, _parse_range(viz_range))
+    except (FileNotFoundError, ValueError) as e:
+        raise _fail(str(e)) from None
+    import numpy as np
+
+    with np.load(out) as z:
+        sizes = sorted({tuple(x) for x in z["shape"].tolist()}) if "shape" in z.files else []
+    mixed = (f" at {len(sizes)} sizes ({', '.join(f'{h}x{w}' for h, w in sizes)}: zero-padded, each true size in "
+             "'shape')") if sizes else ""
+    typer.echo(f"{out}: predictions written{mixed}" + (f"; visualisations in {viz}" if viz else ""))
+
+
+def _summary(result: dict) -> str:
+    keys = [k for k in ("abs_rel", "rmse", "delta_1.25", "f_score_10", "chamfer", "edge_acc", "edge_comp")
+            if k in result["metrics"]]
+    body = "  ".join(f"{k}={result['metrics'][k]:.3f}" for k in keys)
+    return (f"{result['dataset']} [{result['align']}, {result.get('protocol')}] {result['n_scored']}/"
+            f"{result['n_images']} images in {result['seconds']:.1f} s: {body}")
+
+
+@app.command("score")
+def score_cmd(
+    preds: Annotated[Path, typer.Argument(help="predictions NPZ ('pred' (N, h, w) scaled disparity)")],
+    targets: Annotated[Path, typer.Argument(help="targets NPZ ('depth', 'K', ...)")],
+    out: Out = Path("metrics.json"),
+    align: Annotated[str, typer.Option("--align", help="lsqr | median | none | <fixed scale>")] = "lsqr",
+    min_depth: Annotated[float, typer.Option("--min-depth", min=0)] = 1e-3,
+    max_depth: Annotated[float | None, typer.Option("--max-depth", help="default: the dataset's (KBR) value")] = None,
+    crop: Annotated[str, typer.Option("--crop", help="auto (the dataset's, as the protocol applies it) | eigen | "
+                                      "nyud | none")] = "auto",
+    cloud: Annotated[bool | None, typer.Option("--cloud/--no-cloud", help="point-cloud metrics (default: what "
+                                               "the targets say)")] = None,
+    cloud_stride: Annotated[int | None, typer.Option("--cloud-stride", min=1, help="query every n-th point of each "
+                                                     "cloud (default: the protocol's: kbr 2, as the authors; "
+                                                     "corrected 1, every point)")] = None,
+    cloud_max_points: Annotated[int, typer.Option(
+        "--cloud-max-points", min=0, help="cap on the points queried per cloud: an image with N valid pixels uses the "
+        "stride max(S, ceil(N / cap)), S = --cloud-stride; the stride used is in the metrics JSON. The default "
+        "(2**21: a dense 1080x1920 map) leaves every standard benchmark exact. 0 = no cap")] = CLOUD_MAX_POINTS,
+    chamfer: Annotated[bool, typer.Option("--chamfer/--no-chamfer", help="the exact chamfer distance; it needs "
+                                          "the distance of every point, so --no-chamfer is much faster on poor "
+                                          "predictions (the F-Scores are the same)")] = True,
+    model: Annotated[str | None, typer.Option("--model", help="model name stored in the JSON")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="worker processes")] = 1,
+    protocol: Protocol = DEFAULT_PROTOCOL,
+    fallback: Annotated[str, typer.Option("--fallback", help="a degenerate fit: zero (scale = shift = 0, as the "
+                                          "authors) | median (median scaling); flagged in the JSON either way")]
+    = "zero",
+) -> None:
+    """Score predictions: resize -> mask (min, max) -> align -> clip -> metrics per image -> mean.
+
+    Progress, with the estimated time left, goes to stderr (plain lines when stderr is not a terminal).
+    """
+    from kbr.eval.score import EvalWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", EvalWarning)
+        try:
+            result = run_score(preds, targets, out, align, min_depth, max_depth, crop, cloud, cloud_stride, model,
+                               jobs, cloud_max_points=cloud_max_points, chamfer=chamfer, protocol=protocol,
+                               fallback=fallback)
+        except (FileNotFoundError, ValueError) as e:
+            raise _fail(str(e)) from None
+    for w in caught:
+        typer.echo(f"warning: {w.message}", err=True)
+    typer.echo(_summary(result))
+    typer.echo(f"{out}: metrics written")
+
+
+@app.command("table")
+def table_cmd(
+    results: Annotated[list[str] | None, typer.Argument(metavar="[RESULTS_DIR]...", help="one folder per model "
+                                                        "(seeds below it; our metrics JSONs or the authors' "
+                                                        "results YAMLs); NAME=DIR renames")] = None,
+    ref: Annotated[str, typer.Option("--ref", help="reference model for the relative improvement")] = ...,
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for table.{md,tex,csv,png}")] = Path("tables"),
+    align: Annotated[str, typer.Option("--align", help="use results scored with this alignment")] = "lsqr",
+    published: Annotated[list[Path] | None, typer.Option(
+        "--published", help="the authors' results/<experiment> folder (e.g. results/kbr): each model in it is a "
+        "row, after RESULTS_DIR's (repeatable)")] = None,
+    published_models_: Annotated[str | None, typer.Option(
+        "--published-models", help="keep these --published models: main (the rows of the authors' main table: the "
+        "six KBR models, garg, monodepth2_MS, diffnet_MS, hrdepth_MS, MiDaS, DPT_Large, DPT_BEiT_L_512, newcrfs) or "
+        "a comma list; default: all")] = None,
+    ckpt: Annotated[str, typer.Option("--ckpt", help="published results of this checkpoint: auto (as the authors' "
+                                      "main table: last for results/kbr models, best for the baselines, whose KITTI "
+                                      "rows are stereo-scaled), last or best")] = "auto",
+    datasets: Annotated[str | None, typer.Option("--datasets", help="headline (the nine datasets of the KBR "
+                                                 "tables), or a comma list; default: every dataset found")] = None,
+    protocol: Annotated[str | None, typer.Option("--protocol", help="kbr (the mean rank counts the improvement "
+                                                 "column, as the authors) | corrected; default: the results'")]
+    = None,
+) -> None:
+    """Build the KBR-style table: AbsRel and F-Score (or delta<1.25) per dataset, mean rank, improvement."""
+    from kbr.eval.align import parse_align
+    from kbr.eval.published import published_models, resolve_models
+    from kbr.eval.render import write_table
+    from kbr.eval.table import build_table, load_results, parse_source, resolve_datasets
+
+    error = None
+    with warnings.catch_warnings(record=True) as caught:  # shown after the table is built, or before its error
+        warnings.simplefilter("always", UserWarning)
+        try:
+            sources = list(results or [])
+            for root in published or []:
+                sources += published_models(root, resolve_models(published_models_))
+            if not sources:
+                raise ValueError("no results: give RESULTS_DIR or --published")
+            if ckpt not in ("auto", "last", "best"):
+                raise ValueError(f"--ckpt {ckpt!r}: choose auto, last or best")
+            try:
+                a = parse_align(align)
+            except ValueError:
+                if not align.isidentifier():  # a published mode name such as stereo
+                    raise
+                a = align
+            records = load_results(sources, a if isinstance(a, str) else float(a), ckpt=ckpt)
+            table = build_table(records, ref, [parse_source(s)[0] for s in sources], align=str(align),
+                                protocol=protocol, datasets=resolve_datasets(datasets))
+        except (FileNotFoundError, ValueError) as e:
+            error = str(e)
+    for w in caught:
+        typer.echo(f"warning: {w.message}", err=True)
+    if error is not None:
+        raise _fail(error)
+    paths = write_table(table, out)
+    typer.echo(paths["md"].read_text())
+    typer.echo("written: " + ", ".join(str(p) for p in paths.values()))
+
+
+@app.command("convert")
+def convert_cmd(
+    dataset: Annotated[str, typer.Argument(help="kitti_eigen_benchmark | kitti_eigen | kitti_eigen_zhou | syns_val | "
+                                           "syns_test | ddad | diode_indoors | diode_outdoor | sintel | nyud | tum | "
+                                           "mannequin")],
+    src: Annotated[Path, typer.Argument(help="the dataset's root, as unpacked from its official archives")],
+    out: Out = Path("targets.npz"),
+    split: Annotated[Path | None, typer.Option("--split", help="split file (each dataset's default and format: "
+                                               "docs/datasets.md)")] = None,
+    limit: Annotated[int | None, typer.Option("--limit", min=0, help="first N items (0 = all)")] = None,
+    images: Annotated[Path | None, typer.Option("--images", help="separate image root (Sintel)")] = None,
+    opt: Annotated[list[str] | None, typer.Option("--opt", help="converter option KEY=VALUE, e.g. pass=clean, "
+                                                  "camera=CAMERA_01, depth_root=DIR, all_frames=1")] = None,
+    protocol: Protocol = DEFAULT_PROTOCOL,
+) -> None:
+    """Convert an official dataset layout into a targets NPZ (it records the protocol).
+
+    SRC is the folder the dataset's official archives unpack to. docs/datasets.md shows each dataset's folder tree, which files are read, the split files and the --opt options.
+    """  # noqa: E501 (one line: rich rewraps a docstring's lines but keeps its breaks)
+    from kbr.eval.datasets import MissingDataset, convert
+
+    options = {}
+    for item in opt or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise _fail(f"--opt {item!r}: expected KEY=VALUE")
+        options[key] = int(value) if value.lstrip("-").isdigit() else value
+    if split is not None:
+        options["split"] = split
+    if limit is not None:
+        options["limit"] = limit
+    if images is not None:
+        options["images"] = str(images)
+    try:
+        n = convert(dataset, src, out, protocol=protocol, **options)
+    except MissingDataset as e:
+        typer.echo(f"skipped {dataset}: {e}", err=True)
+        raise typer.Exit(2) from None
+    except (TypeError, ValueError) as e:
+        raise _fail(f"{dataset}: {e}") from None
+    typer.echo(f"{out}: {n} {dataset} items (protocol {protocol})")
+
+
+@app.command("suite")
+def suite_cmd(
+    ckpt: Annotated[Path, typer.Argument(help="model (see 'predict')")],
+    targets_dir: Annotated[Path, typer.Argument(help="folder of converted targets NPZs (<dataset>.npz)")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="results folder for this model")] = Path("results/model"),
+    align: Annotated[str, typer.Option("--align")] = "lsqr",
+    device: Annotated[str, typer.Option("--device", help="auto (a GPU when there is one), cpu or cuda[:N]")] = "auto",
+    protocol: Protocol = DEFAULT_PROTOCOL,
+) -> None:
+    """Predict -> score for every targets NPZ in TARGETS_DIR into OUT/<dataset>.json (tables: `kbr eval table`)."""
+    from kbr.eval.protocol import check_protocol
+    from kbr.eval.score import EvalWarning
+
+    try:
+        check_protocol(protocol)
+    except ValueError as e:
+        raise _fail(str(e)) from None
+
+    found = sorted(p for p in targets_dir.glob("*.npz")) if targets_dir.is_dir() else []
+    if not found:
+        raise _fail(f"{targets_dir}: no targets NPZs (convert some with 'kbr eval convert')")
+    for t in found:
+        try:
+            preds = run_predict(ckpt, t, out / "preds" / t.name, device=device)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", EvalWarning)
+                result = run_score(preds, t, out / f"{t.stem}.json", align=align, model=out.name, protocol=protocol)
+        except (FileNotFoundError, ValueError) as e:
+            typer.echo(f"skipped {t.name}: {e}", err=True)
+            continue
+        typer.echo(_summary(result))

@@ -1,0 +1,219 @@
+"""The library behind ``kbr eval predict`` and ``kbr eval score``: run a model on inputs, score predictions.
+
+``eval.cli`` and ``eval.demo`` call these; torch and the other heavy imports stay inside the functions.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from kbr.eval.metrics import CLOUD_MAX_POINTS
+
+LOG_EVERY_S = 30.0  # off a terminal, a progress line at most this often (plus the first and the last update)
+
+
+def _progress(total: int, desc: str, unit: str = "images"):
+    """Progress on stderr, as a context manager and its ``update(n)`` callback (``n``: items done).
+
+    On a terminal: a transient rich bar with the elapsed and the estimated remaining time. Elsewhere (a pipe, a
+    log file): plain lines ``<desc>: n/total <unit>, 12.3 s elapsed, about 45.6 s left``, on the first update,
+    then at most every ``LOG_EVERY_S`` seconds, and on the last.
+    """
+    import contextlib
+    import sys
+    import time
+
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    console = Console(stderr=True)
+    if console.is_terminal:
+        p = Progress(TextColumn(desc), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
+                     TimeRemainingColumn(), transient=True, console=console)
+        task = p.add_task(desc, total=total)
+        return p, lambda n: p.update(task, completed=n)
+    t0, last = time.perf_counter(), [-float("inf")]
+
+    def update(n: int) -> None:
+        now = time.perf_counter()
+        if n <= 0 or (n < total and now - last[0] < LOG_EVERY_S):  # the first call always passes
+            return
+        last[0], elapsed = now, now - t0
+        left = "" if n >= total else f", about {elapsed / n * (total - n):.1f} s left"
+        sys.stderr.write(f"{desc}: {n}/{total} {unit}, {elapsed:.1f} s elapsed{left}\n")
+        sys.stderr.flush()
+
+    return contextlib.nullcontext(), update
+
+
+def _inputs(input_: Path):
+    """(sources, names, targets or None) for a folder of images or a targets NPZ."""
+    from kbr.eval.predict import list_images
+    from kbr.eval.targets import load_targets
+
+    if input_.is_dir():
+        files = list_images(input_)
+        return files, [p.stem for p in files], None
+    if input_.suffix == ".npz":
+        t = load_targets(input_)
+        if t.images is None:
+            raise ValueError(f"{input_}: this targets NPZ holds no 'images' to predict on")
+        return t.images, [f"{i:05d}" for i in range(len(t.images))], t
+    raise ValueError(f"{input_}: INPUT must be a folder of images or a targets .npz")
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` -> ``cuda`` when a GPU is visible, else ``cpu`` (the same default as ``kbr train fit``).
+
+    Raises:
+        ValueError: `device` is not ``auto``, ``cpu`` or a ``cuda[:N]`` device, or CUDA was asked for and is missing.
+    """
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ValueError(f"--device {device!r}: choose auto, cpu or cuda[:N]")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: no CUDA device is visible (use --device cpu or auto)")
+    return device
+
+
+def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | None = None, viz: Path | None = None,
+                batch_size: int = 8, device: str = "auto", viz_range: tuple[float, float] | None = None) -> Path:
+    """Library form of ``kbr eval predict``: predict scaled disparity for every input image and save it.
+
+    Args:
+        ckpt: the model file (any loader registered in ``eval.predict``).
+        input_: a folder of images (sorted by name) or a targets NPZ holding ``images``.
+        out: the predictions NPZ to write.
+        size: network input (H, W) for every image; default (``eval.sizes.default_sizes``) for a targets NPZ: the
+            dataset's KBR size (else 640 wide keeping each image's aspect ratio), resized as the authors' evaluation
+            datasets do (PIL bilinear on the 8-bit image); for a folder: each image at the size rule of the
+            authors' ``api/quickstart/run.py`` (``eval.sizes.quickstart_size``: landscape 640 wide, portrait 384
+            high), resized as it does (torch bilinear on the float image). Our own checkpoints scale these rules
+            to the size they were trained at (``data.size``). Mixed sizes are saved padded with ``shape``
+            (``eval.predict.save_preds``); ``size`` in the NPZ is (2,) or, mixed, (N, 2).
+        viz: if given, write input | colourised disparity | colour bar PNGs into this folder.
+        batch_size: images per forward pass.
+        device: ``auto`` (a GPU when there is one), ``cpu`` or ``cuda[:N]``.
+        viz_range: a fixed disparity range (lo, hi) for every visualisation (default: each image's 5th-95th
+            percentile, ``eval.viz``).
+
+    Returns:
+        The predictions path (``out``).
+
+    Raises:
+        FileNotFoundError: a missing model or input.
+        ValueError: an input that is neither a folder nor a targets NPZ with images.
+    """
+    from kbr.eval.predict import load_model, predict, save_preds, write_viz
+    from kbr.eval.sizes import default_sizes, trained_size
+
+    device = resolve_device(device)
+    sources, names, targets = _inputs(input_)
+    resample = "pil" if targets is not None else "torch"
+    if size is None:
+        spec = targets.spec if targets is not None else None
+        trained = trained_size(ckpt) if Path(ckpt).is_file() else None
+        sizes = default_sizes(sources, spec.size if spec else None, trained, folder=targets is None)
+    else:
+        sizes = [tuple(size)] * len(sources)
+    model = load_model(ckpt, device)
+    bar, update = _progress(len(sources), "predict")
+    with bar:
+        pred = predict(model, sources, sizes, batch_size=batch_size, device=device, progress=update,
+                       resample=resample)
+    uniform = len(set(sizes)) == 1
+    save_preds(out, pred, size=np.asarray(sizes[0] if uniform else sizes, dtype=np.int32))
+    if viz is not None:
+        write_viz(viz, sources, pred, names, vmin=viz_range[0] if viz_range else None,
+                  vmax=viz_range[1] if viz_range else None)
+    return out
+
+
+def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = "lsqr", min_depth: float = 1e-3,
+              max_depth: float | None = None, crop: str = "auto", cloud: bool | None = None,
+              cloud_stride: int | None = None,
+              model: str | None = None, jobs: int = 1, cloud_max_points: int | None = CLOUD_MAX_POINTS,
+              chamfer: bool = True, protocol: str = "kbr", fallback: str = "zero") -> dict:
+    """Library form of ``kbr eval score``: score a predictions NPZ against a targets NPZ.
+
+    Args:
+        preds: predictions NPZ (``pred`` (N, h, w) scaled disparity).
+        targets: targets NPZ (``depth``, ``K``, ...).
+        out: if given, the result is also written here as JSON (atomically).
+        align: ``lsqr``, ``median``, ``none`` or a fixed scale.
+        min_depth: smallest valid depth (m).
+        max_depth: largest valid depth (m); default: the dataset's (KBR) value.
+        crop: ``auto`` (the dataset's, as the protocol applies it: ``DatasetSpec.crop_for``), ``eigen``, ``nyud``
+            or ``none``.
+        cloud: point-cloud metrics; default: what the targets say, else on.
+        cloud_stride: query every n-th point of the clouds; None = the protocol's (``kbr``: 2, ``corrected``: 1).
+        model: model name stored in the result.
+        jobs: worker processes.
+        cloud_max_points: cap on the points queried per cloud (the stride is raised above it; see
+            ``eval.metrics``); None or 0 = no cap.
+        chamfer: compute the (exact, slower) chamfer distance with the point-cloud metrics.
+        protocol: ``kbr`` (the published pipeline) or ``corrected`` (``eval.protocol``); it must match the protocol
+            the targets were converted with, when they record one.
+        fallback: what a degenerate fit becomes: ``zero`` (as the authors) or ``median``.
+
+    Returns:
+        The result dict: dataset, model, preds, targets, then what ``eval.score.score`` returns. Progress, one
+        step per image with the estimated time left, goes to stderr.
+
+    Raises:
+        FileNotFoundError: a missing predictions or targets file.
+        ValueError: malformed inputs or options, targets converted under the other protocol, or no image with a
+            valid pixel (``eval.score.NothingScored``: the message names the predictions file).
+    """
+    from kbr.eval.align import parse_align
+    from kbr.eval.predict import load_preds
+    from kbr.eval.protocol import check_protocol
+    from kbr.eval.score import NothingScored, ScoreConfig, score
+    from kbr.eval.targets import load_targets
+
+    check_protocol(protocol)
+    t = load_targets(targets)
+    if t.protocol is not None and t.protocol != protocol:
+        raise ValueError(f"{targets}: converted with --protocol {t.protocol}, scored with --protocol {protocol}: "
+                         f"score with --protocol {t.protocol} or convert again with --protocol {protocol}")
+    p = load_preds(preds)
+    spec = t.spec
+    if crop == "auto":
+        crop = spec.crop_for(protocol) if spec else "none"
+    if max_depth is None and spec:
+        max_depth = spec.max_depth
+    if cloud is None:
+        cloud = t.cloud if t.cloud is not None else True
+    a = parse_align(align)
+    cfg = ScoreConfig(align=a if isinstance(a, str) else float(a), min_depth=min_depth, max_depth=max_depth,
+                      crop=crop, cloud=cloud, cloud_stride=cloud_stride, cloud_max_points=cloud_max_points or None,
+                      chamfer=chamfer, protocol=protocol, fallback=fallback)
+    bar, update = _progress(len(t), "score")
+    done = iter(range(1, len(t) + 1))
+    with bar:
+        try:
+            result = score(p, t, cfg, progress=lambda _: update(next(done)), jobs=jobs)
+        except NothingScored as e:
+            raise NothingScored(f"{preds}: {e} against {targets}") from None
+    result = {"dataset": t.dataset or Path(targets).stem, "model": model, "preds": str(preds),
+              "targets": str(targets), **{k: v for k, v in result.items() if k != "dataset"}}
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(out)
+    return result

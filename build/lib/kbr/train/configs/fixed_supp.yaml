@@ -1,0 +1,4 @@
+# Ablation: fixed +-1 support frames (no support-gap randomisation).
+base: kbr
+data:
+  fixed_supp: true

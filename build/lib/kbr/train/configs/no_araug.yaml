@@ -1,0 +1,4 @@
+# Ablation: no aspect-ratio augmentation.
+base: kbr
+aug:
+  araug: 0.0
