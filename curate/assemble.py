@@ -8,8 +8,6 @@ image is there): a damaged one is ``not_extracted`` with the reason, and the nex
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pyarrow as pa
 
@@ -143,5 +141,4 @@ def write(cfg: CurateConfig, videos: pa.Table, frames: pa.Table, scenes: pa.Tabl
         OSError: a full disk or another write error; the previous index is then left as it was.
     """
     tables = {"videos": videos, "frames": frames, **({"scenes": scenes} if scenes is not None else {})}
-    config = (json.dumps(cfg.to_dict(), indent=2, sort_keys=True, default=str) + "\n").encode()
-    write_index(index_dir(cfg.root, cfg.dataset), tables, {"config.json": config})
+    write_index(index_dir(cfg.root, cfg.dataset), tables, config=cfg.to_dict())

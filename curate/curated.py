@@ -19,8 +19,9 @@ from collections import Counter
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from kbr.curate.frames import DONE
-from kbr.curate.util import read_json
+from kbr.curate.frames import DONE, recover_swaps
+from kbr.curate.index import read_config
+from kbr.curate.util import TMP_MARK, LockError, read_json, run_lock
 
 
 def _none_or_float(text) -> float | None:
@@ -52,7 +53,7 @@ OPTIONS: dict[str, tuple] = {
 
 
 def _from_config(data_dir: Path) -> dict:
-    cfg = read_json(data_dir / "index" / "config.json")
+    cfg = read_config(data_dir.parent, data_dir.name)  # the build's own, from its tables (config.json may lag)
     out: dict = {}
     if not isinstance(cfg, dict):
         return out
@@ -77,6 +78,8 @@ def _from_markers(data_dir: Path, own_trims: dict[str, set[str]]) -> dict:
     frames = data_dir / "frames"
     markers = sorted(frames.glob(f"*/{DONE}")) if frames.is_dir() else []
     for path in markers:
+        if path.parent.name.startswith(TMP_MARK):  # staged or parked copies (`frames.recover_swaps`) do not vote
+            continue
         done = read_json(path)
         if not isinstance(done, dict) or done.get("status") != "ok" or not isinstance(done.get("options"), dict):
             continue
@@ -90,6 +93,20 @@ def _from_markers(data_dir: Path, own_trims: dict[str, set[str]]) -> dict:
         except (TypeError, ValueError):
             continue
     return out
+
+
+def recover(data_dir: Path) -> None:
+    """Finish or undo the frame swaps a killed run left (`curate.frames.recover_swaps`) before options are read.
+
+    Done under the dataset's run lock; when another run holds it, that run does it.
+    """
+    if not (Path(data_dir) / "frames").is_dir():
+        return
+    try:
+        with run_lock(Path(data_dir)):
+            recover_swaps(Path(data_dir) / "frames")
+    except (LockError, OSError):
+        pass
 
 
 def curated_options(data_dir: Path, rows: Iterable = ()) -> dict:
@@ -131,6 +148,7 @@ def not_given(o: dict, manifest: Path, rows: Iterable = (), say: Callable[[str],
     if given is None:
         return o
     data_dir = Path(o["root"]) / Path(manifest).stem
+    recover(data_dir)
     stored = curated_options(data_dir, rows)
     if "trim_s" in given:  # it sets both trims
         stored = {k: v for k, v in stored.items() if k not in ("trim_start_s", "trim_end_s")}

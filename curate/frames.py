@@ -188,11 +188,71 @@ def staging(out_dir: Path) -> Path:
     return out_dir.with_name(f"{TMP_MARK}{out_dir.name}")
 
 
+def _old(out_dir: Path) -> Path:
+    """Where `_swap` parks a video's committed frames while the new ones move in (``frames/.tmp-old-<id>``)."""
+    return out_dir.with_name(f"{TMP_MARK}old-{out_dir.name}")
+
+
+def _complete(folder: Path) -> dict | None:
+    """The marker of a committed extraction in `folder` (its part file lists ``n_frames`` images), else None."""
+    done = read_json(folder / DONE)
+    if not isinstance(done, dict) or "status" not in done:
+        return None
+    if done["status"] == OK:
+        try:
+            if pq.read_metadata(folder / PART).num_rows != done.get("n_frames"):
+                return None
+        except (OSError, pa.ArrowException):
+            return None
+    return done
+
+
+def _recover(out_dir: Path) -> bool:
+    """Finish or undo one video's swap a killed run left; True when its folder was put back."""
+    old, stage = _old(out_dir), staging(out_dir)
+    put = False
+    if not out_dir.exists() and (old.exists() or stage.is_dir()):
+        new, prev = _complete(stage), _complete(old) if old.exists() else None
+        if new is not None and (new["status"] == OK or prev is None or prev["status"] != OK):
+            os.replace(stage, out_dir)
+            put = True
+        elif old.exists():
+            os.replace(old, out_dir)
+            put = True
+        if put:
+            fsync_dir(out_dir.parent)
+    if out_dir.exists():
+        shutil.rmtree(old, ignore_errors=True)  # only once the video has its folder again
+    return put
+
+
+def recover_swaps(frames_dir: Path) -> list[str]:
+    """Finish or undo the swaps (`_swap`) a killed run left under `frames_dir`, from what is on disk alone.
+
+    Killed after ``<id>`` became ``.tmp-old-<id>`` and before the staged ``.tmp-<id>`` came in, the video has no
+    folder: the staged copy is renamed in when it is complete (its marker and part file are there, and it is ``ok``
+    or the old one is not), else the old one is renamed back. The old copy is deleted only once ``<id>`` is there.
+    Call it with the dataset's run lock held, before anything reads the frames.
+
+    Returns:
+        The ids whose folder was put back.
+    """
+    frames_dir = Path(frames_dir)
+    if not frames_dir.is_dir():
+        return []
+    ids = set()
+    for p in frames_dir.glob(f"{TMP_MARK}*"):
+        if p.is_dir():
+            name = p.name[len(TMP_MARK):]  # .tmp-<id> (staged) or .tmp-old-<id> (parked)
+            ids.add(name.removeprefix("old-"))
+    return [vid for vid in sorted(ids) if _recover(frames_dir / vid)]
+
+
 def _swap(stage: Path, out_dir: Path) -> None:
     """Put the complete extraction `stage` in place of `out_dir` (two renames; the old folder goes after)."""
-    trash = out_dir.with_name(f"{TMP_MARK}old-{out_dir.name}")
-    shutil.rmtree(trash, ignore_errors=True)
+    trash = _old(out_dir)
     if out_dir.exists():
+        shutil.rmtree(trash, ignore_errors=True)  # (a swap that ended; `recover_swaps` ran at start-up)
         os.replace(out_dir, trash)
     os.replace(stage, out_dir)
     fsync_dir(out_dir.parent)
@@ -222,9 +282,9 @@ def extract_video(task: FrameTask) -> StageResult:
     The caller decides whether other parameters may replace committed frames (`curate.pipeline` asks the
     user first); here a marker with another key is simply redone.
 
-    Frames are extracted into `staging` and swapped in only when the extraction ended (ok, too short, no
-    shots): a source found damaged (``corrupt``) or a full disk (``io_error``) leaves the committed frames
-    as they were, and the failure is kept beside them in ``_failed.json`` (`FAILED`) for the index to report.
+    Frames are extracted into `staging` and swapped in only when the extraction ended: a result other than ``ok``
+    (a damaged source, one too short or without kept shots now, a full disk) never replaces committed frames;
+    they stay as they were, and the failure is kept beside them in ``_failed.json`` (`FAILED`) for the index.
     """
     result = {"video_id": task.video_id, "status": "ok", "error": None, "n_frames": 0, "cached": False,
               "repaired": None}
@@ -263,9 +323,10 @@ def extract_video(task: FrameTask) -> StageResult:
     except OSError as e:  # disk full, permissions: not the video's fault, so not cached
         shutil.rmtree(stage, ignore_errors=True)
         return {**result, "status": "io_error", "error": f"{type(e).__name__}: {e}"}
-    if result["status"] == "corrupt" and (n := _kept_earlier(done)):
+    if result["status"] != OK and (n := _kept_earlier(done)):  # never swapped in over a complete extraction
         shutil.rmtree(stage, ignore_errors=True)
-        result["error"] += (f" (the source is damaged; the {n} frames extracted earlier are kept in "
+        why = "the source is damaged" if result["status"] == "corrupt" else "the source gives none now"
+        result["error"] += (f" ({why}; the {n} frames extracted earlier are kept in "
                             f"frames/{task.video_id} until it is restored or replaced)")
         try:
             atomic_write_json(task.out_dir / FAILED, {"key": key, **result})

@@ -134,6 +134,8 @@ def write_table(table: pa.Table, path: Path) -> None:
 
 
 GENERATION = b"kbr_index_generation"  # schema metadata: one id shared by the tables of one index build
+CONFIG = b"kbr_config"  # schema metadata: the build's settings (``config.json``), JSON
+CONFIG_KEY = "index_generation"  # config.json: the id of the build it belongs to
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -149,29 +151,38 @@ def _fsync_dir(folder: Path) -> None:
         os.close(dfd)
 
 
-def write_index(folder: Path, tables: dict[str, pa.Table], extra: dict[str, bytes] | None = None) -> str:
+def write_index(folder: Path, tables: dict[str, pa.Table], extra: dict[str, bytes] | None = None,
+                config: dict | None = None) -> str:
     """Write the tables of one index build (``{"videos": t, "frames": t, ...}``) as a pair: all of them or none.
 
-    Every table (and each `extra` file, e.g. ``config.json``) is written to a temporary name and fsync'ed
-    first; only when all are on disk are they renamed into place. A full disk (or any error) while writing
-    leaves the previous files untouched and no temporary file behind. Each table carries the build's id in
-    its schema metadata (`GENERATION`), so a reader can tell a matched pair (`index_problem`).
+    Every table (and each `extra` file) is written to a temporary name and fsync'ed first; only when all are on
+    disk are they renamed into place. A full disk (or any error) while writing leaves the previous files untouched
+    and no temporary file behind. Each table carries the build's id in its schema metadata (`GENERATION`), so a
+    reader can tell a matched pair (`index_problem`). `config`, the build's settings, goes into ``config.json``
+    with the same id (``index_generation``) and into every table's metadata (`read_config` reads it from there).
 
     Returns:
         The build's generation id.
     """
+    import json
     import uuid
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     generation = uuid.uuid4().hex
+    settings: dict[bytes, bytes] = {}
+    if config is not None:
+        config = {**config, CONFIG_KEY: generation}
+        settings[CONFIG] = json.dumps(config, sort_keys=True, default=str).encode()
+        extra = {"config.json": (json.dumps(config, indent=2, sort_keys=True, default=str) + "\n").encode(),
+                 **(extra or {})}
     done: list[tuple[Path, Path]] = []
     try:
         for name, table in tables.items():
             tmp = folder / f".tmp-{os.getpid()}-{name}.parquet"
             done.append((tmp, folder / f"{name}.parquet"))
             meta = {**(table.schema.metadata or {}), b"kbr_schema_version": SCHEMA_VERSION.encode(),
-                    GENERATION: generation.encode()}
+                    GENERATION: generation.encode(), **settings}
             pq.write_table(table.replace_schema_metadata(meta), tmp)
         for name, data in (extra or {}).items():
             tmp = folder / f".tmp-{os.getpid()}-{name}"
@@ -196,17 +207,48 @@ def write_index(folder: Path, tables: dict[str, pa.Table], extra: dict[str, byte
 
 def index_problem(root: Path, dataset: str) -> str | None:
     """None when the index tables of a dataset belong to one build (or predate build ids), else why not."""
+    import json
+
     folder = index_dir(root, dataset)
     seen = {}
     for name in ("videos", "frames", "scenes"):
         if (folder / f"{name}.parquet").is_file():
-            meta = pq.read_schema(folder / f"{name}.parquet").metadata or {}
-            seen[name] = meta.get(GENERATION)
+            try:
+                meta = pq.read_schema(folder / f"{name}.parquet").metadata or {}
+            except (OSError, pa.ArrowException) as e:
+                return f"{folder / f'{name}.parquet'}: not a readable Parquet table ({type(e).__name__}): " \
+                       "run `kbr curate index` to rebuild it"
+            seen[f"{name}.parquet"] = meta.get(GENERATION)
+    try:
+        config = json.loads((folder / "config.json").read_text())
+    except (OSError, ValueError):
+        config = None
+    if seen and isinstance(config, dict) and CONFIG_KEY in config:  # (older builds did not stamp config.json)
+        seen["config.json"] = str(config[CONFIG_KEY]).encode()
     ids = {g for g in seen.values() if g is not None}
     if len(ids) > 1 or (ids and None in seen.values()):
-        return (f"{folder}: {', '.join(f'{n}.parquet' for n in seen)} come from different index builds (a run "
+        return (f"{folder}: {', '.join(seen)} come from different index builds (a run "
                 "was killed while renaming them): run `kbr curate index` to rebuild them")
     return None
+
+
+def read_config(root: Path, dataset: str) -> dict | None:
+    """The settings of the index build on disk: from ``videos.parquet`` (the tables), else ``config.json``."""
+    import json
+
+    folder = index_dir(root, dataset)
+    try:
+        text = (pq.read_schema(folder / "videos.parquet").metadata or {}).get(CONFIG)
+        if text is not None:
+            config = json.loads(text)
+            return config if isinstance(config, dict) else None
+    except (OSError, ValueError, pa.ArrowException):
+        pass
+    try:
+        config = json.loads((folder / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return config if isinstance(config, dict) else None
 
 
 def read_frames(root: Path, dataset: str) -> pa.Table:

@@ -14,7 +14,6 @@ the config says ``force``: nothing curated is deleted unasked.
 from __future__ import annotations
 
 import os
-import shutil
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -29,7 +28,7 @@ from kbr.curate.download.cookies import sweep_cookie_copies
 from kbr.curate.download.fetch import DownloadTask, fetch_video, invalidate
 from kbr.curate.download.limiter import Limits
 from kbr.curate.executor import STAGES, Executor, ExecutorError, LocalExecutor, RayOptions, StageResult, T, console
-from kbr.curate.frames import DONE, FAILED, FrameTask, extract_video, params_options, verify
+from kbr.curate.frames import DONE, FAILED, FrameTask, extract_video, params_options, recover_swaps, verify
 from kbr.curate.index import index_dir
 from kbr.curate.intrinsics import colmap
 from kbr.curate.intrinsics.estimate import IntrinsicsTask, estimate_video, read_frames
@@ -289,12 +288,11 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
         raise ValueError(f"unknown stages {sorted(unknown)}: choose from {', '.join(STAGES)}")
     work = [s for s in STAGES if s in stages and (s != "shots" or cfg.kind == "cribstv")]
     with run_lock(cfg.data_dir, wait=cfg.wait, on_wait=lambda msg: console.print(f"[yellow]{msg}", highlight=False)):
+        recover_swaps(cfg.data_dir / "frames")  # swaps a killed run left half-way: finished or undone, never lost
         if "frames" in work and not cfg.force and (lines := changed_options(rows, cfg, work)):
             raise OptionsChanged(lines)
         for folder in (cfg.videos_dir, index_dir(cfg.root, cfg.dataset), cfg.data_dir / "report"):
             sweep_tmp(folder)  # leftovers of dead runs (we hold the lock); frame folders are swept per video
-        for trash in (cfg.data_dir / "frames").glob(".tmp-old-*"):  # replaced frames a killed run did not delete
-            shutil.rmtree(trash, ignore_errors=True)
         repaired: list[dict] = []
         disk: dict[str, str] = {}  # video_id -> error of the rows a full disk stopped this run
         if work:

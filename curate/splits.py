@@ -20,6 +20,7 @@ a video whose trimmed length matches theirs gives their lines exactly.
 from __future__ import annotations
 
 import math
+import os
 import re
 import sys
 from dataclasses import dataclass, field
@@ -28,9 +29,10 @@ from pathlib import Path
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from kbr.curate.index import read_config
 from kbr.curate.manifest import SAFE_NAME
 from kbr.curate.sampling import exact
-from kbr.curate.util import atomic_write_bytes, atomic_write_json, read_json
+from kbr.curate.util import atomic_write_bytes, atomic_write_json, fsync_dir, tmp_name
 
 MODES = ("train", "val")
 SEQ = re.compile(r"^\d{5}$")
@@ -94,7 +96,7 @@ def load_dataset(data_dir: str | Path) -> Dataset:
     if not (index / "videos.parquet").is_file() or not (index / "frames.parquet").is_file():
         raise SplitError([f"{index}: no index here (videos.parquet, frames.parquet): give ROOT/<dataset> of a "
                           "curated dataset, or run `kbr curate index` first"])
-    config = read_json(index / "config.json") or {}
+    config = read_config(index.parent.parent, index.parent.name) or {}
     kind, fps = _kind(index, config), exact(config.get("fps", "10"))
     frames = pq.read_table(index / "frames.parquet", columns=["video_id", "segment", "frame", "split"])
     starts = {}
@@ -326,9 +328,46 @@ def _item_text(item) -> str:
     return f"{item:010d}" if isinstance(item, int) else f"{item[0]:010d} {item[1]:010d}"
 
 
+def check_out(path: str | Path) -> Path:
+    """Refuse (SplitError, one line) a report path that is empty, a folder, under a file, or an existing file.
+
+    The report never replaces a file: pointed at an index table, a manifest or a published split it would
+    destroy it.
+    """
+    text = str(path)
+    path = Path(path)
+    if not text.strip() or text in (".", "..") or path.is_dir():
+        raise SplitError([f"--out {text!r}: a folder or no name: give the report's file name (JSON)"])
+    if os.path.lexists(path):
+        raise SplitError([f"--out {path}: already exists: the report never replaces a file; choose a new name"])
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise SplitError([f"--out {path}: {parent} is not a folder"])
+    return path
+
+
 def write_report(report: dict, path: str | Path) -> None:
-    """Write the report as JSON, by temporary name and rename."""
-    atomic_write_json(Path(path), report)
+    """Write the report as JSON to the new file `path` (temporary name, fsync, then a link that never replaces).
+
+    Raises:
+        SplitError: `path` exists by now (made while the check ran), or cannot be written.
+    """
+    path = check_out(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = tmp_name(path)
+        atomic_write_json(tmp, report)
+        try:
+            os.link(tmp, path)  # fails on an existing name, unlike rename
+        finally:
+            tmp.unlink(missing_ok=True)
+        fsync_dir(path.parent)
+    except FileExistsError:
+        raise SplitError([f"--out {path}: already exists: the report never replaces a file"]) from None
+    except OSError as e:
+        raise SplitError([f"--out {path}: cannot write it ({e.strerror or e})"]) from None
 
 
 def main(command: str, *args) -> int:
@@ -342,6 +381,8 @@ def main(command: str, *args) -> int:
             lines, code = [f"{path}: {n} lines" for path, n in export_splits(*args)], 0
         else:
             data, published, out = args
+            if out is not None:
+                check_out(out)  # before any work
             report = check_splits(data, published)
             if out is not None:
                 write_report(report, out)

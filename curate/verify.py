@@ -24,8 +24,8 @@ from PIL import Image
 from kbr.curate.assemble import build_index
 from kbr.curate.config import ConfigError, CurateConfig
 from kbr.curate.download.fetch import verified
-from kbr.curate.frames import DAMAGED, DONE, FrameParams, FrameTask, extract_video
-from kbr.curate.index import index_problem
+from kbr.curate.frames import DAMAGED, DONE, FrameParams, FrameTask, extract_video, recover_swaps
+from kbr.curate.index import index_problem, read_config
 from kbr.curate.manifest import ManifestRow
 from kbr.curate.shots.detect import DetectParams, Thresholds
 from kbr.curate.status import OK
@@ -66,7 +66,7 @@ def check_images(root: Path, frames, jobs: int = 2) -> dict[str, dict[str, str]]
 
 def _config(data_dir: Path) -> CurateConfig:
     """The dataset's own settings, from ``index/config.json`` (the fields that decide its index)."""
-    d = read_json(data_dir / "index" / "config.json")
+    d = read_config(data_dir.parent, data_dir.name)  # the build's own (its tables), config.json else
     if not isinstance(d, dict):
         raise VerifyError(f"{data_dir}: no readable index/config.json (is it a curated dataset, ROOT/<dataset>?)")
     keep = {f.name for f in fields(CurateConfig)} - {"root", "dataset", "download", "detect", "thresholds", "rejects",
@@ -124,6 +124,7 @@ def verify_dataset(data_dir: Path, repair: bool = False, jobs: int = 2) -> dict:
         raise VerifyError(f"{data_dir}: no index/frames.parquet (pass ROOT/<dataset> of a curated dataset)")
     cfg = _config(data_dir)
     with run_lock(data_dir):
+        recover_swaps(data_dir / "frames")  # a swap a killed run left half-way
         frames = pq.read_table(index)
         t0 = time.perf_counter()
         bad = check_images(cfg.root, frames, jobs)

@@ -14,7 +14,6 @@ root, which leaves an absolute path as it is), and relative to the root when it 
 
 from __future__ import annotations
 
-import json
 import os
 from collections import Counter
 from collections.abc import Iterable
@@ -250,8 +249,7 @@ def index_images(root: Path, dataset: str, videos: list[Video], frames: list[Fra
                   "jpeg_quality": jpeg_quality if transcode else None,
                   "imported": datetime.now().astimezone().isoformat(sep=" ", timespec="seconds")}
         write_index(idx, {"frames": pa.Table.from_pylist(frows, schema=FRAMES),
-                          "videos": pa.Table.from_pylist(vrows, schema=VIDEOS)},
-                    {"config.json": (json.dumps(config, indent=2, sort_keys=True, default=str) + "\n").encode()})
+                          "videos": pa.Table.from_pylist(vrows, schema=VIDEOS)}, config=config)
     splits = Counter(r["split"] for r in frows)
     return {"videos": len(vrows), "corrupt": sum(1 for r in vrows if r["status"] != "ok"), "frames": len(frows),
             "bad": sum(len(b) for b in bad.values()), "splits": dict(splits), "index": idx,
