@@ -22,6 +22,7 @@ from kbr.curate.shots.detect import DETECTORS, DetectParams, ShotTask, Threshold
 from kbr.curate.util import redact_url
 
 KINDS = ("slowtv", "cribstv")
+IMPORT_KINDS = ("kitti", "mannequin")  # `kbr curate import`: image folders, never a manifest
 IMAGE_FORMATS = ("jpg", "png")
 DEFAULT_TRIM_S = 300.0  # SlowTV: 5 min trimmed at each end (the authors' curation)
 
@@ -131,6 +132,9 @@ class CurateConfig:
             for part in path.split("."):
                 value = getattr(value, part)
             _check_range(option, value, lo, hi)
+        if self.kind in IMPORT_KINDS:  # read back from an import's index: a manifest run would replace it
+            raise ConfigError(f"{self.data_dir} holds a {self.kind} import (`kbr curate import {self.kind}`): a "
+                              "manifest curated there would replace its index; use another --root or manifest name")
         if self.kind not in KINDS:
             raise ConfigError(f"--kind {self.kind!r}: choose {' or '.join(KINDS)}")
         if self.image_format not in IMAGE_FORMATS:

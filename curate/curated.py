@@ -157,6 +157,6 @@ def not_given(o: dict, manifest: Path, rows: Iterable = (), say: Callable[[str],
     kept = {k: v for k, v in stored.items() if k in o and k not in given}
     defaults = {"trim_start_s": DEFAULT_TRIM_S, "trim_end_s": DEFAULT_TRIM_S, "kind": default_kind(Path(manifest))}
     shown = [f"--{k.replace('_', '-')} {v}" for k, v in kept.items() if k != "rejects" and v != defaults.get(k, o[k])]
-    if shown and say is not None:
+    if shown and say is not None and kept.get("kind") not in ("kitti", "mannequin"):  # (an import: refused next)
         say(f"using the frame options {data_dir} was curated with: {' '.join(shown)}")
     return {**o, **kept}

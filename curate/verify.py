@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from kbr.curate.assemble import build_index
-from kbr.curate.config import ConfigError, CurateConfig
+from kbr.curate.config import IMPORT_KINDS, ConfigError, CurateConfig
 from kbr.curate.download.fetch import verified
 from kbr.curate.frames import DAMAGED, DONE, FrameParams, FrameTask, extract_video, recover_swaps
 from kbr.curate.index import index_problem, read_config
@@ -106,6 +106,29 @@ def _repair(cfg: CurateConfig, vid: str) -> str | None:
     return None if res["status"] == OK else f"re-extraction gave {res['status']}: {res['error']}"
 
 
+IMPORTS = IMPORT_KINDS  # `kbr curate import`: images indexed in place (or JPEG copies), no sources
+
+
+def _verify_import(data_dir: Path, jobs: int) -> dict:
+    """`verify_dataset` for an imported dataset: decode and report; its images are the source, nothing to redo."""
+    kind = read_config(data_dir.parent, data_dir.name)["kind"]
+    with run_lock(data_dir):
+        frames = pq.read_table(data_dir / "index" / "frames.parquet")
+        t0 = time.perf_counter()
+        bad = check_images(data_dir.parent, frames, jobs)
+        seconds = time.perf_counter() - t0
+    left = {vid: f"rerun `kbr curate import {kind} ...`: damaged JPEG copies are made again, a damaged source "
+            "image must be restored" for vid in bad}
+    report = {"images": frames.num_rows, "seconds": round(seconds, 3), "repaired": [], "left": left,
+              "bad": {vid: {"images": len(im), "first": min(im), "why": im[min(im)]} for vid, im in bad.items()}}
+    n_bad = sum(len(im) for im in bad.values())
+    lines = [f"verify: {frames.num_rows} images decoded in {seconds:.1f} s; "
+             + (f"{n_bad} in {len(bad)} videos fail" if bad else "all good")]
+    lines += [f"{vid}: {b['images']} images fail (first: {b['first']} {b['why']}); {left[vid]}"
+              for vid, b in report["bad"].items()]
+    return {**report, "lines": lines}
+
+
 def verify_dataset(data_dir: Path, repair: bool = False, jobs: int = 2) -> dict:
     """Decode every indexed image of ``data_dir`` (``ROOT/<dataset>``); mark, and with `repair` redo, what fails.
 
@@ -122,6 +145,8 @@ def verify_dataset(data_dir: Path, repair: bool = False, jobs: int = 2) -> dict:
     index = data_dir / "index" / "frames.parquet"
     if not index.is_file():
         raise VerifyError(f"{data_dir}: no index/frames.parquet (pass ROOT/<dataset> of a curated dataset)")
+    if (read_config(data_dir.parent, data_dir.name) or {}).get("kind") in IMPORTS:
+        return _verify_import(data_dir, jobs)
     cfg = _config(data_dir)
     with run_lock(data_dir):
         recover_swaps(data_dir / "frames")  # a swap a killed run left half-way

@@ -78,6 +78,8 @@ def read_splits(splits: Path, n_fields: int, required: Iterable[str] = ("train",
             if len(fields) != n_fields:
                 raise ImportInputError(f"{path}:{i}: {n_fields} fields expected, got {len(fields)}: {line.strip()!r}")
             rows.append((str(path), i, fields))
+        if not rows and split in required:  # an empty list would replace an index with an empty one
+            raise ImportInputError(f"{path}: no split line (the file is empty): nothing to import")
         out[split] = rows
     return out
 
@@ -143,7 +145,7 @@ def probe(task: tuple[str, str | None, int]) -> tuple[int, int, int, str | None]
         with Image.open(src) as im:
             w, h = im.size
             if out is not None:
-                if not os.path.exists(out):
+                if not _good_copy(out, w, h):  # a copy cut or damaged since: made again
                     rgb = im.convert("RGB")
                     tmp = tmp_name(Path(out))
                     rgb.save(tmp, "JPEG", quality=quality)
@@ -158,11 +160,52 @@ def probe(task: tuple[str, str | None, int]) -> tuple[int, int, int, str | None]
     return w, h, size, None
 
 
+def _good_copy(path: str, w: int, h: int) -> bool:
+    """Whether the JPEG copy at `path` is there and decodes in full at `w` x `h`."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return im.format == "JPEG" and im.size == (w, h)
+    except (OSError, ValueError, SyntaxError):
+        return False
+
+
+def check_target(data_dir: Path, kind: str) -> None:
+    """Refuse (:class:`ImportInputError`) a dataset folder that holds something an import of `kind` would replace.
+
+    A curated SlowTV or CribsTV dataset (its ``index/config.json``, frame markers or download records) or an import
+    of another kind is never overwritten: the message names ``--dataset``.
+    """
+    from kbr.curate.index import read_config
+
+    config = read_config(data_dir.parent, data_dir.name) or {}
+    had = config.get("kind") if config else None
+    if had is None and (any(data_dir.glob("frames/*/_done.json")) or any(data_dir.glob("videos/*.json"))):
+        had = "curated"
+    if had is not None and had != kind:
+        what = f"a curated {had} dataset" if had != "curated" else "a curated dataset (frames/, videos/)"
+        if had in ("kitti", "mannequin"):
+            what = f"a {had} import"
+        raise ImportInputError(f"--dataset {data_dir.name}: {data_dir} holds {what}; importing {kind} there would "
+                               "replace its index: choose another --dataset")
+
+
 def _probe_all(tasks: list[tuple[str, str | None, int]], jobs: int) -> list[tuple[int, int, int, str | None]]:
-    if jobs <= 1 or len(tasks) < 2:
+    from concurrent.futures.process import BrokenProcessPool
+
+    jobs = min(jobs, len(tasks), os.cpu_count() or 1)  # never more processes than images or CPUs
+    if jobs <= 1:
         return [probe(t) for t in tasks]
-    with ProcessPoolExecutor(jobs, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-        return list(pool.map(probe, tasks, chunksize=max(1, min(256, len(tasks) // (8 * jobs)))))
+    out: list[tuple[int, int, int, str | None]] = []
+    try:
+        with ProcessPoolExecutor(jobs, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+            for res in pool.map(probe, tasks, chunksize=max(1, min(256, len(tasks) // (8 * jobs)))):
+                out.append(res)
+    except BrokenProcessPool:  # a worker was killed (out of memory, by hand): the rest is checked here
+        out += [probe(t) for t in tasks[len(out):]]
+    return out
 
 
 def _k_at(f: Frame, w: int, h: int) -> tuple[float | None, ...]:
@@ -217,6 +260,7 @@ def index_images(root: Path, dataset: str, videos: list[Video], frames: list[Fra
     data_dir = Path(root) / dataset
     out_dir = data_dir / "frames"
     with run_lock(data_dir, wait=wait):
+        check_target(data_dir, settings.get("kind", ""))
         sweep_tmp(out_dir)
         outs: list[str | None] = [None] * len(frames)
         if transcode:

@@ -18,8 +18,9 @@ given at ``S_rect_0X`` and scaled to each image's stored size (KITTI's sizes dif
 
 from __future__ import annotations
 
+import math
 import re
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 from kbr.curate.imports.common import (
@@ -65,8 +66,9 @@ def read_calib(path: Path, cam: str) -> tuple[tuple[float, float, float, float],
         raise ImportInputError(f"{path}: no {e.args[0]} (the rectified camera {cam})") from None
     except ValueError:
         raise ImportInputError(f"{path}: P_rect_{n} / S_rect_{n} hold something that is not a number") from None
-    if len(P) != 12 or len(S) != 2 or min(S) <= 0 or P[0] <= 0 or P[5] <= 0:
-        raise ImportInputError(f"{path}: P_rect_{n} needs 12 numbers (fx, fy > 0) and S_rect_{n} 2 sizes > 0")
+    if (len(P) != 12 or len(S) != 2 or not all(map(math.isfinite, P + S)) or min(S) <= 0 or P[0] <= 0
+            or P[5] <= 0):
+        raise ImportInputError(f"{path}: P_rect_{n} needs 12 finite numbers (fx, fy > 0) and S_rect_{n} 2 sizes > 0")
     return (P[0], P[5], P[2], P[6]), (round(S[1]), round(S[0]))
 
 
@@ -97,6 +99,7 @@ def collect(src: Path, splits: Path) -> tuple[list[Video], list[Frame], int]:
     for (seq, cam, n), value in listed.items():
         by_cam[(seq, cam)][n] = value
     calibs: dict[tuple[str, str], tuple] = {}
+    dates = Counter(seq.split("/")[1] for seq in {seq for seq, _ in by_cam})
     videos, frames = [], []
     for (seq, cam) in sorted(by_cam):
         date, drive = seq.split("/")
@@ -111,7 +114,7 @@ def collect(src: Path, splits: Path) -> tuple[list[Video], list[Frame], int]:
         for n, (_, where) in sorted(by_cam[(seq, cam)].items()):
             if n not in on_disk:
                 raise ImportInputError(f"{where}: {images / f'{n:010d}.png'}: no such image")
-        vid = f"{drive}_{cam[-2:]}"
+        vid = f"{drive}_{cam[-2:]}" if dates[drive] == 1 else f"{date}_{drive}_{cam[-2:]}"  # one drive, two dates
         videos.append(Video(vid, seq, images, "driving", date, FPS, "png"))
         frames += [Frame(vid, n, p, by_cam[(seq, cam)].get(n, ("gap", ""))[0], K, K_hw, n / FPS)
                    for n, p in sorted(on_disk.items())]

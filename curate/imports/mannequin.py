@@ -16,6 +16,7 @@ One video per listed clip, holding every image of its folder (unlisted ones are 
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
@@ -55,9 +56,13 @@ def read_calibration(path: Path) -> dict[int, tuple[tuple[float, float, float, f
         try:
             if len(fields) != n:
                 raise ValueError
-            return [kind(v) for v in fields]
+            values = [kind(v) for v in fields]
+            if not all(math.isfinite(v) for v in values):  # nan, inf: would land in the index as K
+                raise ValueError
+            return values
         except ValueError:
-            raise ImportInputError(f"{path}:{i}: {n} {'integers' if kind is int else 'numbers'} expected") from None
+            what = "integers" if kind is int else "numbers (finite)"
+            raise ImportInputError(f"{path}:{i}: {n} {what} expected") from None
 
     n_images, offset = numbers(0, 2, int)
     if len(lines) - 1 != 6 * n_images:
