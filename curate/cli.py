@@ -24,7 +24,7 @@ from kbr.curate.download.fetch import FORMAT, DownloadOptions, parse_extractor_a
 from kbr.curate.download.limiter import Limits
 from kbr.curate.executor import RayOptions, parse_resources
 from kbr.curate.import_cli import app as import_app
-from kbr.curate.manifest import ManifestError, read_manifest
+from kbr.curate.manifest import ManifestError, check_files, read_manifest
 
 app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests.", no_args_is_help=True,
                   add_completion=False)
@@ -161,9 +161,10 @@ def _fail(msg: str) -> typer.Exit:
     return typer.Exit(2)
 
 
-def _load(manifest: Path) -> list:
+def _load(manifest: Path, files: bool = False) -> list:
     try:
-        return read_manifest(manifest)
+        rows = read_manifest(manifest)
+        return check_files(rows, manifest) if files else rows  # validate: a missing file would be a failed row
     except ManifestError as e:
         for line in e.problems:
             typer.echo(f"error: {line}", err=True)
@@ -370,12 +371,10 @@ def verify(data: Annotated[Path, typer.Argument(help="ROOT/<dataset>: a curated 
 
 @app.command()
 def validate(manifest: Annotated[Path, typer.Argument(help="manifest CSV")]) -> None:
-    """Check a manifest and print its row count per category."""
-    from collections import Counter
-
-    rows = _load(manifest)
-    counts = Counter(r.category for r in rows)
-    typer.echo(f"{manifest}: {len(rows)} rows ok (" + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ")")
+    """Check a manifest (and that its local files are there); print its row count per category."""
+    rows = _load(manifest, files=True)
+    counts = {k: sum(r.category == k for r in rows) for k in sorted({r.category for r in rows})}
+    typer.echo(f"{manifest}: {len(rows)} rows ok (" + ", ".join(f"{k} {v}" for k, v in counts.items()) + ")")
 
 
 # -- the authors' split files (curate/splits.py) ------------------------------------------------------------------

@@ -12,6 +12,8 @@ link-local addresses (169.254.0.0/16, fe80::/10: the cloud metadata services).
 from __future__ import annotations
 
 import csv
+import difflib
+import io
 import ipaddress
 import math
 import re
@@ -23,7 +25,7 @@ from urllib.parse import parse_qs, unquote, urlparse
 REQUIRED = ("video_id", "category")
 OPTIONAL = ("url", "path", "subcategory", "seq", "trim_start_s", "trim_end_s")
 SAFE_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-CONTROL = re.compile(r"[\x00-\x08\x0a-\x1f\x7f]")  # line breaks, NUL and the like (a tab is left to strip)
+CONTROL = re.compile("[\x00-\x08\x0a-\x1f\x7f\x85\u2028\u2029]")  # line breaks (Unicode's too), NUL; a tab strips
 SAFE_NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}$")  # a dataset name (the manifest's stem): a folder
 YOUTUBE_ID = re.compile(r"^[A-Za-z0-9_-]{11}$")
 YOUTUBE_HOSTS = {"youtube.com", "www.youtube.com", "m.youtube.com", "music.youtube.com", "youtu.be"}
@@ -178,9 +180,39 @@ def parse_row(raw: dict[str, str], line: int, base: Path) -> tuple[ManifestRow |
         file = Path(path) if Path(path).is_absolute() else (base / path).absolute()
         if file.is_dir():
             return None, [f"path {path!r} is a directory, not a video file"]
+        if file.exists() and not file.is_file():  # /dev/zero, a FIFO, a socket: would be read for ever or block
+            return None, [f"path {path!r} is not a regular file (a device, FIFO or socket), not a video file"]
     row = ManifestRow(vid, get["category"], get["subcategory"], url, file, get["seq"] or None,
                       trims["trim_start_s"], trims["trim_end_s"], line)
     return row, []
+
+
+def header_problems(header: list[str]) -> list[str]:
+    """What is wrong with a manifest's column names: unknown (with the nearest known name), duplicate, unnamed."""
+    known = REQUIRED + OPTIONAL
+    out, first = [], {}
+    for i, name in enumerate(header, 1):
+        if name in first:
+            out.append(f"column {name!r} appears twice (columns {first[name]} and {i})")
+        elif not name:
+            out.append(f"column {i} has no name")
+        elif name not in known:
+            near = difflib.get_close_matches(name, known, n=1)
+            hint = f"did you mean {near[0]!r}?" if near else f"the columns are {', '.join(known)}"
+            out.append(f"unknown column {name!r}: {hint}")
+        first.setdefault(name, i)
+    return out
+
+
+def check_files(rows: list[ManifestRow], path: Path) -> list[ManifestRow]:
+    """`rows`, or ManifestError with one line per row whose local ``path`` is not there (``kbr curate validate``).
+
+    A run does not refuse them: such a row becomes a ``missing_file`` failure and the others carry on.
+    """
+    missing = [f"{path}:{r.line}: path {str(r.path)!r} not found" for r in rows if r.path and not r.path.is_file()]
+    if missing:
+        raise ManifestError(missing)
+    return rows
 
 
 def csv_rows(reader: csv.DictReader, path: Path, numbered: list[tuple[int, str]]):
@@ -220,7 +252,10 @@ def read_manifest(path: str | Path) -> list[ManifestRow]:
         raise ManifestError([f"{path}:{line}: not UTF-8 text (byte 0x{data[e.start]:02x}); save the manifest as "
                              "UTF-8"]) from None
     # lines starting with '#' are comments (the CribsTV template rows); line numbers stay the file's own
-    numbered = [(i, ln) for i, ln in enumerate(text.splitlines(keepends=True), start=1)  # a quoted line break stays
+    # lines end at \n, \r\n or \r only, as the csv module reads them: str.splitlines would also cut at a form
+    # feed, \x85 or U+2028 inside a field (a row split in two, in silence)
+    lines = io.StringIO(text, newline="").readlines()
+    numbered = [(i, ln) for i, ln in enumerate(lines, start=1)  # a quoted line break stays
                 if ln.strip() and not ln.lstrip().startswith("#")]
     if not numbered:
         raise ManifestError([f"{path}: manifest is empty"])
@@ -231,10 +266,15 @@ def read_manifest(path: str | Path) -> list[ManifestRow]:
         missing.append("url or path")
     if missing:
         raise ManifestError([f"{path}:{numbered[0][0]}: missing column(s): {', '.join(missing)}"])
+    bad = header_problems(header)
+    if bad:
+        raise ManifestError([f"{path}:{numbered[0][0]}: {e}" for e in bad])
     reader.fieldnames = header
     rows, problems, seen, folded = [], [], {}, {}
     for number, raw in csv_rows(reader, path, numbered):
         row, errors = parse_row(raw, number, path.parent)
+        if raw.get(None):  # more fields than the header has columns: their values would be dropped
+            errors = [f"{len(header) + len(raw[None])} fields, the header has {len(header)} columns"]
         if row is not None and row.video_id in seen:
             errors = [f"duplicate video_id {row.video_id!r} (first on line {seen[row.video_id]})"]
         elif row is not None and row.video_id.lower() in folded:

@@ -276,7 +276,8 @@ def _local(task: DownloadTask, prev: dict) -> dict:
     rec = {"video_id": task.row.video_id, "file": str(file), "downloader_version": "local", "format_id": None,
            "attempts": prev.get("attempts", 0) + 1}
     if not file.is_file():
-        return {**rec, "status": "missing_file", "error": f"path not found: {file}"}
+        why = "not a regular file (a device, FIFO or socket)" if file.exists() else "path not found"
+        return {**rec, "status": "missing_file", "error": f"{why}: {file}"}
     return _finish(rec, file)
 
 
