@@ -1,4 +1,4 @@
-"""Camera helpers: intrinsics padding/resizing, disparity <-> depth, back-projection and evaluation crops."""
+"""Camera helpers: intrinsics, disparity <-> depth, the evaluator's map resize, back-projection, evaluation crops."""
 
 from __future__ import annotations
 
@@ -62,6 +62,55 @@ def to_inv(x: np.ndarray) -> np.ndarray:
     pos = x > 0
     out[pos] = 1.0 / x[pos]
     return out
+
+
+def _linear_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """OpenCV's INTER_LINEAR taps along one axis: source indices (i0, i1) and float32 weights (w0, w1).
+
+    Output pixel ``d`` samples ``(d + 0.5) * n_in / n_out - 0.5`` (pixel centres aligned), cast to float32 and split
+    into its floor and fraction; a sample left of the first pixel or right of the last takes that pixel alone
+    (``resize.cpp`` ``resizeGeneric``: ``fx = 0``). Whatever the scale, each output reads two source pixels: no
+    antialiasing filter widens when the map shrinks.
+    """
+    f = ((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5).astype(np.float32)
+    i0 = np.floor(f).astype(np.int64)
+    f = (f - i0).astype(np.float32)
+    before, after = i0 < 0, i0 >= n_in - 1
+    f[before | after] = 0
+    i0 = np.clip(i0, 0, n_in - 1)
+    return i0, np.minimum(i0 + 1, n_in - 1), (np.float32(1) - f).astype(np.float32), f
+
+
+def resize_linear(x: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Resize a (h, w) map to (H, W) as ``cv2.resize(x, (W, H), interpolation=cv2.INTER_LINEAR)`` on float32.
+
+    The arithmetic of OpenCV's own code path: a horizontal then a vertical two-tap pass in float32, and an exact
+    halving of both sides as the 2x2 mean (OpenCV switches INTER_LINEAR to its fast INTER_AREA there, which gives
+    the same values). It agrees with OpenCV's own path to one float32 ulp, is identical on the exact halving, and
+    within about 2e-5 (relative) of the Intel IPP routine that OpenCV's wheels call for other float resizes. Unlike
+    PIL's bilinear filter it never antialiases: a map shrunk by 2 averages 2x2 pixels, not 4x4.
+
+    Args:
+        x: (h, w) float map.
+        hw: the output (H, W).
+
+    Returns:
+        (H, W) float32.
+    """
+    x = np.asarray(x, dtype=np.float32)
+    if x.ndim != 2:
+        raise ValueError(f"expected an (h, w) map, got {x.shape}")
+    (h, w), (H, W) = x.shape, (int(hw[0]), int(hw[1]))
+    if H < 1 or W < 1:
+        raise ValueError(f"cannot resize to {H}x{W}")
+    if (h, w) == (H, W):
+        return x
+    if (h, w) == (2 * H, 2 * W):
+        return ((x[0::2, 0::2] + x[0::2, 1::2]) + (x[1::2, 0::2] + x[1::2, 1::2])) * np.float32(0.25)
+    c0, c1, a0, a1 = _linear_taps(w, W)
+    rows = x[:, c0] * a0 + x[:, c1] * a1
+    r0, r1, b0, b1 = _linear_taps(h, H)
+    return (rows[r0] * b0[:, None] + rows[r1] * b1[:, None]).astype(np.float32)
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

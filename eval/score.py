@@ -1,12 +1,13 @@
 """Scoring predictions against targets: resize -> mask -> align -> clip -> metrics, averaged over images.
 
 The pipeline is that of jspenmar/slowtv_monodepth ``src/core/evaluator.py`` (``MonoDepthEvaluator.__call__`` and
-``run``): the scaled disparity is upsampled bilinearly to the target, pixels with target depth in
-(min_depth, max_depth), inside the crop and with a positive prediction are kept, the prediction is aligned
-(``eval.align``), clipped to [min_depth, max_depth], and each image's metrics are averaged over the images that
-have valid pixels. With depth-boundary masks (SYNS-Patches) a second pass scores the edge pixels: the
-``*_edges`` metrics and ``eval.edges`` (EdgeAcc, EdgeComp, DirAcc, ...). ``ScoreConfig.protocol`` picks ``kbr``
-(the published pipeline, quirks included) or ``corrected`` (see ``eval.protocol``).
+``run``): the scaled disparity is resized bilinearly to the target (their ``cv2.resize`` INTER_LINEAR, which never
+antialiases: ``resize_to``), pixels with target depth in (min_depth, max_depth), inside the crop and with a positive
+prediction are kept, the prediction is aligned (``eval.align``), clipped to [min_depth, max_depth], and each
+image's metrics are averaged over the images that have valid pixels. With depth-boundary masks (SYNS-Patches) a
+second pass scores the edge pixels: the ``*_edges`` metrics and ``eval.edges`` (EdgeAcc, EdgeComp, DirAcc, ...).
+``ScoreConfig.protocol`` picks ``kbr`` (the published pipeline, quirks included) or ``corrected`` (see
+``eval.protocol``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 
 from kbr.eval.align import DegenerateAlignment, align, nearly_constant, parse_align
 from kbr.eval.edges import edge_metrics
-from kbr.eval.geometry import crop_mask
+from kbr.eval.geometry import crop_mask, resize_linear
 from kbr.eval.metrics import CLOUD_MAX_POINTS, UNITS, cloud_stride, depth_metrics, pointcloud_metrics
 from kbr.eval.protocol import DEFAULT_PROTOCOL, check_protocol
 from kbr.eval.targets import Targets
@@ -110,7 +111,11 @@ class ItemScore:
 
 
 def resize_to(pred: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """Bilinearly resize a (h, w) map to (H, W) (pixel-area aligned, as cv2/PIL do).
+    """Resize a (h, w) prediction to the target's (H, W) as the authors' evaluator does, enlarging or shrinking.
+
+    slowtv_monodepth ``src/core/evaluator.py`` ``upsample`` calls ``cv2.resize(pred, (w, h), INTER_LINEAR)``, which
+    never antialiases; ``eval.geometry.resize_linear`` is that arithmetic (PIL's bilinear filter, used before,
+    widens when it shrinks and smooths a larger prediction than the ground truth).
 
     Args:
         pred: (h, w) float map.
@@ -119,13 +124,7 @@ def resize_to(pred: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     Returns:
         (H, W) float32.
     """
-    from PIL import Image
-
-    pred = np.asarray(pred, dtype=np.float32)
-    if pred.shape == tuple(hw):
-        return pred
-    img = Image.fromarray(np.ascontiguousarray(pred))
-    return np.asarray(img.resize((int(hw[1]), int(hw[0])), Image.Resampling.BILINEAR), dtype=np.float32)
+    return resize_linear(pred, hw)
 
 
 def valid_mask(depth: np.ndarray, cfg: ScoreConfig) -> np.ndarray:

@@ -179,3 +179,40 @@ def test_no_chamfer_keeps_the_f_scores(scene):
             fast = score(pred, Targets(depth, K), ScoreConfig(chamfer=False, protocol=protocol))
         assert "chamfer" in full["metrics"] and "chamfer" not in fast["metrics"]
         assert fast["metrics"] == {k: v for k, v in full["metrics"].items() if k != "chamfer"}
+
+
+def test_resize_is_the_authors_cv2_linear_both_ways():
+    """src/core/evaluator.py ``upsample``: cv2.resize INTER_LINEAR, which never antialiases (PIL's bilinear does)."""
+    cv2 = pytest.importorskip("cv2")
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    pred = rng.uniform(0.01, 10, (960, 1280)).astype(np.float32)  # a model run at twice the ground truth's size
+    ref = cv2.resize(pred, (640, 480), interpolation=cv2.INTER_LINEAR)
+    ours = resize_to(pred, (480, 640))
+    assert ours.dtype == np.float32 and np.array_equal(ours, ref)
+    pil = np.asarray(Image.fromarray(pred).resize((640, 480), Image.Resampling.BILINEAR), np.float32)
+    assert np.abs(pil - ref).max() > 1.0  # PIL averages 4x4 pixels here, cv2 2x2
+    for (h, w), (H, W) in (((192, 640), (375, 1242)), ((37, 53), (80, 160)), ((100, 100), (30, 31))):
+        x = rng.uniform(1, 2, (h, w)).astype(np.float32)
+        # OpenCV's own arithmetic to one float32 ulp; its wheels' IPP routine within 2e-5
+        np.testing.assert_allclose(resize_to(x, (H, W)), cv2.resize(x, (W, H), interpolation=cv2.INTER_LINEAR),
+                                   rtol=3e-5)
+
+
+def test_a_larger_prediction_scores_as_the_authors_evaluator(scene):
+    """A noisy 960x1280 prediction against 480x640 ground truth: the AbsRel of the authors' evaluator."""
+    cv2 = pytest.importorskip("cv2")
+    from kbr.eval.synth.planes import render_scene
+
+    _, gt, K = render_scene(1, (480, 640), seed=3)
+    _, hi, _ = render_scene(1, (960, 1280), seed=3)
+    pred = (np.exp(np.random.default_rng(0).normal(0, 0.5, hi[0].shape)) / hi[0]).astype(np.float32)
+    # their pipeline: cv2 resize, mask, least squares on the normal equations in disparity, clip, AbsRel in %
+    p = cv2.resize(pred, (640, 480), interpolation=cv2.INTER_LINEAR)
+    m = (gt[0] > 1e-3) & (gt[0] < 100) & (p > 0)
+    x, y = p[m].astype(np.float64), 1 / gt[0][m].astype(np.float64)
+    a, b = np.linalg.solve([[(x * x).sum(), x.sum()], [x.sum(), m.sum()]], [(x * y).sum(), y.sum()])
+    theirs = 100 * np.mean(np.abs(np.clip(1 / (a * x + b), 1e-3, 100) - gt[0][m]) / gt[0][m])
+    ours = score_item(pred, gt[0], K[0], ScoreConfig(cloud=False, max_depth=100.0)).metrics["abs_rel"]
+    assert ours == pytest.approx(theirs, rel=1e-4) and ours == pytest.approx(21.13, abs=0.01)  # PIL gave 13.06
