@@ -33,16 +33,25 @@ from kbr.eval.targets import save_targets
 CAMS = {"l": "image_02", "r": "image_03", "2": "image_02", "3": "image_03"}
 
 
-def read_calib(path: Path) -> dict[str, np.ndarray]:
-    """Parse a KITTI ``calib_cam_to_cam.txt`` (``KEY: v1 v2 ...``) into float arrays (non-numeric keys skipped)."""
+def read_calib(path: Path, dtype=np.float64) -> dict[str, np.ndarray]:
+    """Parse a KITTI ``calib_*.txt`` (``KEY: v1 v2 ...``) into arrays of ``dtype`` (non-numeric keys skipped).
+
+    ``calib_dtype(protocol)`` gives the type: float32 under ``kbr``, as the authors' ``src/devkits/kitti_raw.py``
+    ``load_dict`` parses every calibration, float64 under ``corrected``.
+    """
     out = {}
     for line in Path(path).read_text().splitlines():
         key, _, vals = line.partition(":")
         try:
-            out[key.strip()] = np.array(vals.split(), dtype=np.float64)
+            out[key.strip()] = np.array(vals.split(), dtype=dtype)
         except ValueError:
             continue
     return out
+
+
+def calib_dtype(protocol: str):
+    """The type KITTI calibrations are parsed in: float32 under ``kbr`` (the authors' ``load_calib``), else float64."""
+    return np.float32 if protocol == "kbr" else np.float64
 
 
 def find_depth(depth_roots: list[Path], drive: str, cam: str, frame: str) -> Path | None:
@@ -118,7 +127,8 @@ def _convert_annotated(src: Path, out: Path, split: Path | None, limit: int | No
     for seq, frame, cam in read_split(split, limit):
         date, drive = Path(seq).parent.name, Path(seq).name
         if date not in calibs:
-            calibs[date] = read_calib(require(src / date / "calib_cam_to_cam.txt", "KITTI calibration"))
+            calibs[date] = read_calib(require(src / date / "calib_cam_to_cam.txt", "KITTI calibration"),
+                                      calib_dtype(protocol))
         image = require(src / seq / cam / "data" / f"{frame}.png", "KITTI image")
         gt = find_depth(roots, drive, cam, frame) or find_depth(roots, seq, cam, frame)
         if gt is None:

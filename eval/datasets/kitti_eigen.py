@@ -17,12 +17,15 @@ jspenmar/slowtv_monodepth ``src/devkits/kitti_raw.py`` (``load_depth_velodyne``,
 ``project_velo``), which is monodepth2's ``kitti_utils.generate_depth_map``. The protocol picks the rest
 (``eval.protocol``: ``kitti_eigen_depth``, ``kitti_eigen_zbuffer``, ``kitti_K``):
 
-- ``kbr``: the depth of a point is the velodyne's forward distance ``x`` (``use_velo_depth``, which the authors'
+- ``kbr``: the calibration is parsed as float32, as their ``load_calib`` (``kitti.read_calib``), so that every point
+  lands in the pixel it lands in there (in float64 a few points a scan round into the next pixel); the depth of a
+  point is the velodyne's forward distance ``x`` (``use_velo_depth``, which the authors'
   ``export_kitti_targets.py`` turns on for ``eigen`` only, "to match what original papers used"); points are
   written in file order (the last wins), then every group of points sharing the index ``y * (W - 1) + x - 1``
   (monodepth2's ``sub2ind``, which also merges the last column of a row with the first of the next) writes its
   nearest depth at the pixel of its first point. K = ``K_0x`` (the unrectified camera), as their export.
-- ``corrected``: the depth is the camera's z, the nearest return wins at each pixel, and K = ``P_rect_0x``.
+- ``corrected``: the calibration is read in float64, the depth is the camera's z, the nearest return wins at each
+  pixel, and K = ``P_rect_0x``.
 
 Scoring (``eval.targets.DATASETS['kitti_eigen']``, the authors' ``cfg/eval/kitti_eigen.yaml``): depth in
 (0.001, 80) m, and the Garg crop under both protocols. Their config sets ``use_eigen_crop``, which their
@@ -37,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from kbr.eval.datasets import MissingDataset, require
-from kbr.eval.datasets.kitti import camera_K, find_split, read_calib, read_split
+from kbr.eval.datasets.kitti import calib_dtype, camera_K, find_split, read_calib, read_split
 from kbr.eval.targets import save_targets
 
 
@@ -56,7 +59,11 @@ def read_velodyne(path: Path) -> np.ndarray:
 
 def velo_to_image(cam2cam: dict[str, np.ndarray], velo2cam: dict[str, np.ndarray], cam: str,
                   name: str = "calibration") -> np.ndarray:
-    """(3, 4) ``P_rect_0x . R_rect_00 . [R|T]``: velodyne points (homogeneous) to camera x's rectified pixels.
+    """(4, 4) float64 ``P_rect_0x . R_rect_00 . [R|T]``: velodyne points (homogeneous) to camera x's rectified pixels.
+
+    Composed as the authors' ``load_depth_velodyne`` and ``project_velo`` do, in their order: ``P`` (made 4x4) times
+    ``R_rect_00`` (in a 4x4 identity), times ``[R|T]``, which their ``T_from_Rt`` builds in the calibration's own
+    type (float32 under ``kbr``, see ``kitti.read_calib``), times the identity; the products are float64.
 
     Args:
         cam2cam: a parsed ``calib_cam_to_cam.txt``.
@@ -71,11 +78,12 @@ def velo_to_image(cam2cam: dict[str, np.ndarray], velo2cam: dict[str, np.ndarray
     for key, (calib, size) in need.items():
         if calib.get(key) is None or calib[key].size != size:
             raise ValueError(f"{name}: no {key} ({size} numbers)")
+    P = np.vstack((cam2cam[f"P_rect_{cam[-2:]}"].reshape(3, 4), np.array([[0.0, 0.0, 0.0, 1.0]])))
     R_rect = np.eye(4)
     R_rect[:3, :3] = cam2cam["R_rect_00"].reshape(3, 3)
-    Tr = np.eye(4)
+    Tr = np.eye(4, dtype=velo2cam["R"].dtype)
     Tr[:3, :3], Tr[:3, 3] = velo2cam["R"].reshape(3, 3), velo2cam["T"]
-    return cam2cam[f"P_rect_{cam[-2:]}"].reshape(3, 4) @ R_rect @ Tr
+    return (P @ R_rect) @ Tr @ np.eye(4)
 
 
 def project_velodyne(points: np.ndarray, P: np.ndarray, hw: tuple[int, int], protocol: str = "corrected"
@@ -84,7 +92,7 @@ def project_velodyne(points: np.ndarray, P: np.ndarray, hw: tuple[int, int], pro
 
     Args:
         points: (N, 3+) velodyne ``x, y, z`` (metres; extra columns ignored).
-        P: (3, 4) projection from ``velo_to_image``.
+        P: (4, 4) (or (3, 4)) projection from ``velo_to_image``.
         hw: the image size (H, W).
         protocol: ``kbr`` (velodyne x as the depth, the authors' duplicate handling) or ``corrected`` (camera z,
             the nearest return per pixel); see the module docstring.
@@ -95,11 +103,14 @@ def project_velodyne(points: np.ndarray, P: np.ndarray, hw: tuple[int, int], pro
     h, w = hw
     pts = np.asarray(points, dtype=np.float64)[:, :3]
     pts = pts[pts[:, 0] >= 0]  # in front of the velodyne
-    proj = np.c_[pts, np.ones(len(pts))] @ np.asarray(P, dtype=np.float64).T
+    P = np.asarray(P, dtype=np.float64)
+    if P.shape == (3, 4):
+        P = np.vstack((P, [0.0, 0.0, 0.0, 1.0]))
+    proj = (P @ np.c_[pts, np.ones(len(pts))].T)[:3]  # (4, 4) @ (4, N), as the authors' project_velo
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.round(proj[:, 0] / proj[:, 2]) - 1
-        v = np.round(proj[:, 1] / proj[:, 2]) - 1
-    z = pts[:, 0] if protocol == "kbr" else proj[:, 2]
+        u = np.round(proj[0] / proj[2]) - 1
+        v = np.round(proj[1] / proj[2]) - 1
+    z = pts[:, 0] if protocol == "kbr" else proj[2]
     keep = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     if protocol != "kbr":
         keep &= z > 0
@@ -159,8 +170,10 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
     for seq, frame, cam in read_split(split, limit):
         date = Path(seq).parent.name
         if date not in calibs:
-            calibs[date] = (read_calib(require(src / date / "calib_cam_to_cam.txt", "KITTI calibration")),
-                            read_calib(require(src / date / "calib_velo_to_cam.txt", "KITTI velodyne calibration")))
+            dtype = calib_dtype(protocol)  # kbr: float32, as the authors' load_calib
+            calibs[date] = (read_calib(require(src / date / "calib_cam_to_cam.txt", "KITTI calibration"), dtype),
+                            read_calib(require(src / date / "calib_velo_to_cam.txt", "KITTI velodyne calibration"),
+                                       dtype))
         cam2cam, velo2cam = calibs[date]
         image = require(src / seq / cam / "data" / f"{frame}.png", "KITTI image")
         scan = require(src / seq / "velodyne_points" / "data" / f"{frame}.bin", "KITTI velodyne scan")

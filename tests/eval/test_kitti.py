@@ -141,3 +141,88 @@ def test_kitti_eigen_scores_inside_the_garg_crop(tmp_path):
     # of the four returns, the two at the image's edge columns fall outside the crop
     assert r["config"]["crop"] == "eigen" and r["config"]["max_depth"] == 80.0
     assert r["per_image"][0]["n_pixels"] == 2 and r["metrics"]["abs_rel"] == pytest.approx(37.5)  # 15 m vs 10, 20
+
+
+# The public 2011_09_26 calibration of KITTI raw (calib_cam_to_cam.txt, calib_velo_to_cam.txt), the rows read here.
+CAM_TO_CAM_0926 = (
+    "calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n"
+    "K_02: 9.597910e+02 0.000000e+00 6.960217e+02 0.000000e+00 9.569251e+02 2.241806e+02 0.000000e+00 0.000000e+00 "
+    "1.000000e+00\n"
+    "R_rect_00: 9.999239e-01 9.837760e-03 -7.445048e-03 -9.869795e-03 9.999421e-01 -4.278459e-03 7.402527e-03 "
+    "4.351614e-03 9.999631e-01\n"
+    "S_rect_02: 1.242000e+03 3.750000e+02\n"
+    "P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 "
+    "2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03\n")
+VELO_TO_CAM_0926 = (
+    "calib_time: 15-Mar-2012 11:37:16\n"
+    "R: 7.533745e-03 -9.999714e-01 -6.166020e-04 1.480249e-02 7.280733e-04 -9.998902e-01 9.998621e-01 7.523790e-03 "
+    "1.480755e-02\nT: -4.069766e-03 -7.631618e-02 -2.717806e-01\n")
+# velodyne returns (float32) that the calibration in float64 puts one pixel away from where float32 puts them
+BORDERLINE = [(68.09539031982422, 17.180089950561523, 0.28688883781433105),  # row 177 in float64, 178 in float32
+              (31.289073944091797, -11.762850761413574, 0.5364225506782532),  # column 883 / 884
+              (33.246185302734375, 21.277347564697266, -0.4249134659767151),  # column 144 / 145
+              (66.40049743652344, -13.80692195892334, 0.2300264835357666)]  # row 174 / 175
+
+
+def authors_eigen_depth(src, frame: str) -> np.ndarray:
+    """slowtv_monodepth src/devkits/kitti_raw.py as written: load_dict (float32), T_from_Rt (float32, in torch
+    there), load_depth_velodyne -> points2depth -> project_velo with use_velo_depth, then the Counter z-buffer."""
+    from collections import Counter
+
+    def load_dict(path):
+        return {line.split()[0].strip(":"): np.array(line.split()[1:], dtype=np.float32)
+                for line in path.read_text().splitlines()[1:]}
+
+    cam2cam, velo2cam = load_dict(src / DATE / "calib_cam_to_cam.txt"), load_dict(src / DATE / "calib_velo_to_cam.txt")
+    P = np.vstack((cam2cam["P_rect_02"].reshape(3, 4), np.array([0, 0, 0, 1], dtype=float)[None]))
+    Pi = np.eye(4)
+    Pi[:3, :3] = cam2cam["R_rect_00"].reshape(3, 3)
+    Pi = P @ Pi
+    Tr = np.eye(4, dtype=np.float32)
+    Tr[:3, :3], Tr[:3, 3] = velo2cam["R"].reshape(3, 3), velo2cam["T"]
+    w, h = cam2cam["S_rect_02"].astype(int)
+    pts = np.fromfile(src / DATE / DRIVE / "velodyne_points" / "data" / f"{frame}.bin", dtype=np.float32).reshape(-1, 4)
+    pts[:, 3] = 1.0
+    img = (Pi @ Tr @ np.eye(4) @ pts.T)[:3]
+    img[:2] /= img[-1][None]
+    img[2] = pts[:, 0]
+    img[:2] = img[:2].round() - 1
+    valid = (img[0] >= 0) & (img[0] < w) & (img[1] >= 0) & (img[1] < h) & (pts[:, 0] >= 0)
+    img = img.T[valid]
+    xs, ys = img[:, :2].T.astype(int)
+    depth = np.zeros((h, w), dtype=np.float32)
+    depth[ys, xs] = img[:, 2]
+    idxs = ys * (w - 1) + xs - 1
+    for idx in (i for i, c in Counter(idxs).items() if c > 1):
+        first = np.where(idxs == idx)[0]
+        depth[ys[first[0]], xs[first[0]]] = img[first, 2].min()
+    return depth.clip(min=0)
+
+
+def test_kitti_eigen_kbr_is_pixel_identical_to_the_authors_on_real_calibration(tmp_path):
+    src = tmp_path / "kitti_raw"
+    write_raw(src)
+    (src / DATE / "calib_cam_to_cam.txt").write_text(CAM_TO_CAM_0926)
+    (src / DATE / "calib_velo_to_cam.txt").write_text(VELO_TO_CAM_0926)
+    write_rgb(src / DATE / DRIVE / "image_02" / "data" / f"{FRAME:010d}.png", (375, 1242))
+    rng = np.random.default_rng(0)  # a scan-like cloud (some behind, some outside the image), the borderline points
+    cloud = np.c_[rng.uniform(-5, 80, 3000), rng.uniform(-30, 30, 3000), rng.uniform(-2.5, 1.5, 3000)]
+    pts = np.r_[cloud, BORDERLINE]
+    np.c_[pts, np.full(len(pts), 0.5)].astype(np.float32).tofile(
+        src / DATE / DRIVE / "velodyne_points" / "data" / f"{FRAME:010d}.bin")
+    convert("kitti_eigen", src, tmp_path / "kbr.npz")
+    ours = load_targets(tmp_path / "kbr.npz").depth[0]
+    theirs = authors_eigen_depth(src, f"{FRAME:010d}")
+    assert np.count_nonzero(theirs) > 500 and np.array_equal(ours, theirs)
+    # the same projection with the calibration in float64 moves the borderline points into other pixels
+    from kbr.eval.datasets.kitti import read_calib
+    from kbr.eval.datasets.kitti_eigen import project_velodyne, velo_to_image
+
+    def depth_with(dtype, points):
+        P = velo_to_image(read_calib(src / DATE / "calib_cam_to_cam.txt", dtype),
+                          read_calib(src / DATE / "calib_velo_to_cam.txt", dtype), "image_02")
+        return project_velodyne(np.asarray(points, np.float32), P, (375, 1242), "kbr")
+
+    f64, f32 = depth_with(np.float64, BORDERLINE), depth_with(np.float32, BORDERLINE)
+    assert np.count_nonzero(f32) == np.count_nonzero(f64) == 4 and not ((f64 > 0) & (f32 > 0)).any()
+    assert (theirs[f32 > 0] > 0).all() and not np.array_equal(depth_with(np.float64, pts), theirs)
