@@ -160,9 +160,10 @@ def table_cmd(
         "--published-models", help="keep these --published models: main (the rows of the authors' main table: the "
         "six KBR models, garg, monodepth2_MS, diffnet_MS, hrdepth_MS, MiDaS, DPT_Large, DPT_BEiT_L_512, newcrfs) or "
         "a comma list; default: all")] = None,
-    ckpt: Annotated[str, typer.Option("--ckpt", help="published results of this checkpoint: auto (as the authors' "
-                                      "main table: last for results/kbr models, best for the baselines, whose KITTI "
-                                      "rows are stereo-scaled), last or best")] = "auto",
+    ckpt: Annotated[str, typer.Option("--ckpt", help="published results of this checkpoint: auto (the one a model "
+                                      "folder holds; where it holds both, as the authors' main table: last for "
+                                      "results/kbr models, best for the baselines, whose KITTI rows are "
+                                      "stereo-scaled), last or best")] = "auto",
     datasets: Annotated[str | None, typer.Option("--datasets", help="headline (the nine datasets of the KBR "
                                                  "tables), or a comma list; default: every dataset found")] = None,
     protocol: Annotated[str | None, typer.Option("--protocol", help="kbr (the mean rank counts the improvement "

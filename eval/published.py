@@ -4,7 +4,8 @@ jspenmar/slowtv_monodepth publishes per-seed results as ``results/<experiment>/<
 <dataset>_<ckpt>_<align>.yaml``, with keys such as ``AbsRel``, ``F-Score (10)`` and the LaTeX-named delta < 1.25.
 ``PUBLISHED_DATASETS`` maps their dataset names (``mc``, ``syns_test``, ...) to ours and ``PUBLISHED_METRICS`` their
 metric names to our keys. ``published_ckpt`` and ``MAIN_TABLE_MODELS`` are their ``api/eval/generate_tables.py``
-``main``'s choices: ``last`` for the KBR models, ``best`` for the baselines, and the rows of the main table.
+``main``'s choices: ``last`` for the KBR models, ``best`` for the baselines (a folder holding one checkpoint's
+files alone gets that one), and the rows of the main table.
 ``eval.table.load_results`` reads these files beside our metrics JSONs.
 """
 
@@ -82,15 +83,38 @@ def load_yaml(path: Path):
         raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
 
 
-def published_ckpt(folder: Path, ckpt: str = "auto") -> str:
-    """The published checkpoint read for a model folder: ``ckpt``, or under ``auto`` the authors' choice.
+# The authors' experiments and the checkpoint their main table reads of each (api/eval/generate_tables.py ``main``).
+EXPERIMENT_CKPT = {"kbr": "last", "benchmark": "best", "midas": "best", "newcrfs": "best"}
 
-    ``auto`` is ``api/eval/generate_tables.py`` ``main``: ``last`` for the models of their ``results/kbr``
-    experiment, ``best`` for every baseline (``benchmark``, ``midas``, ``newcrfs``: they publish only ``best``).
+
+def published_ckpt(folder: Path, ckpt: str = "auto", name: str | None = None) -> str:
+    """The published checkpoint read for a model folder: ``ckpt``, or under ``auto`` the one it holds.
+
+    ``auto``: a folder whose results files are all of one checkpoint (``*_last_*.yaml`` only, say) gets that one,
+    wherever it lies; a folder holding both gets the choice of ``api/eval/generate_tables.py`` ``main`` for the
+    experiment it sits in (``EXPERIMENT_CKPT``: ``last`` under ``results/kbr``, ``best`` under the baselines').
+    Elsewhere both is ambiguous and ``--ckpt`` must pick.
+
+    Args:
+        folder: the model folder (``<experiment>/<model>``, or a copy of one anywhere).
+        ckpt: ``auto``, ``last`` or ``best``.
+        name: the model's name, for the error.
+
+    Raises:
+        ValueError: under ``auto``, a folder outside the authors' experiments that holds both checkpoints.
     """
     if ckpt != "auto":
         return ckpt
-    return "last" if Path(folder).resolve().parent.name == "kbr" else "best"
+    folder = Path(folder)
+    held = {m["ckpt"] for p in folder.rglob("*.yaml") if p.parent.name == "results"
+            and (m := PUBLISHED_FILE.match(p.name))}
+    if len(held) == 1:
+        return held.pop()
+    experiment = folder.resolve().parent.name
+    if held and experiment not in EXPERIMENT_CKPT:
+        raise ValueError(f"{name or folder}: {folder} holds both last and best results files: pick one with "
+                         "--ckpt last or --ckpt best")
+    return EXPERIMENT_CKPT.get(experiment, "best")
 
 
 # The rows of the authors' main table (api/eval/generate_tables.py ``main``), in its order: the KBR models of

@@ -12,7 +12,9 @@ reference row (positive = better than the reference). This is jspenmar/slowtv_mo
 The authors' per-seed results YAMLs are read too (their names, units and checkpoints: ``eval.published``), so a
 new model can sit beside the published baselines without re-running them. Each published model's checkpoint is
 picked as ``generate_tables.py`` ``main`` does: ``last`` for the KBR models, ``best`` for the baselines, and the
-stereo-scaled KITTI files of the self-supervised baselines, which have no ``lsqr`` one there.
+stereo-scaled KITTI files of the self-supervised baselines, which have no ``lsqr`` one there; a model folder that
+holds one checkpoint's files alone gets that one wherever it lies (``eval.published.published_ckpt``). A NaN in
+one of their files is left out, with a warning, and the other seeds are averaged, as their pandas mean does.
 
 Rendering (Markdown, LaTeX, CSV, PNG) is ``eval.render``.
 """
@@ -85,6 +87,19 @@ def _finite_metrics(metrics: dict, path: Path) -> dict:
     return {k: v for k, v in metrics.items() if k not in bad}
 
 
+def _finite_published(data: dict, path: Path) -> dict:
+    """An authors' results file without its NaN (or inf) metrics, each named in a warning.
+
+    Their ``generate_tables.py`` averages the seeds with a pandas mean, which skips a NaN: the cell is the mean of
+    the other seeds (and says from how many), never NaN.
+    """
+    bad = [k for k, v in data.items() if isinstance(v, float) and not math.isfinite(v) and published_metrics({k: 1.0})]
+    if bad:
+        warnings.warn(f"{path}: {', '.join(bad[:5])} is {'NaN' if math.isnan(data[bad[0]]) else data[bad[0]]}: left "
+                      "out, the other seeds averaged (as the authors' pandas mean)", UserWarning, stacklevel=3)
+    return {k: v for k, v in data.items() if k not in bad}
+
+
 def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") -> list[dict]:
     """Collect the results under each source folder (recursively) that were scored with ``align``.
 
@@ -95,7 +110,8 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
     ``mode='stereo'`` for ``benchmark``); the record then says ``align: stereo``.
 
     Warns (``UserWarning``) when a model has no result at ``align`` where it has some at another alignment or
-    checkpoint (``constant: no lsqr results; found median``), and when a file holds no finite metric.
+    checkpoint (``constant: no lsqr results; found median``), when a file holds a NaN metric (left out: the other
+    seeds are averaged, as the authors' pandas mean does), and when a file holds no finite metric.
 
     Args:
         sources: ``DIR`` or ``NAME=DIR``, one folder per model (seeds below it).
@@ -133,7 +149,7 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
                 continue
             mine.append({"model": model, "dataset": dataset, "metrics": metrics, "path": str(path),
                          "protocol": data.get("protocol"), "align": str(align)})
-        want = published_ckpt(folder, ckpt)
+        want = published_ckpt(folder, ckpt, model)
         files: dict[tuple[str, str], list[Path]] = {}  # (dataset, align) -> files of the wanted checkpoint
         for path in sorted(folder.rglob("*.yaml")):
             m = PUBLISHED_FILE.match(path.name)
@@ -155,8 +171,12 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
                 if isinstance(data, dict):
                     if dataset == "kitti_eigen" and "MAE" not in data:
                         data = eigen_set_to_benchmark_units(data)
-                    mine.append({"model": model, "dataset": dataset, "metrics": published_metrics(data),
-                                 "path": str(path), "protocol": "kbr", "align": used})
+                    metrics = published_metrics(_finite_published(data, path))
+                    if not metrics:
+                        warnings.warn(f"{path}: no metrics: left out of the table", UserWarning, stacklevel=2)
+                        continue
+                    mine.append({"model": model, "dataset": dataset, "metrics": metrics, "path": str(path),
+                                 "protocol": "kbr", "align": used})
         have = {r["dataset"] for r in mine}
         missing = {d: sorted(v) for d, v in found.items() if d not in have}
         if missing and not mine:

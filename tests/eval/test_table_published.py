@@ -129,3 +129,50 @@ def test_a_published_kitti_eigen_file_is_read_in_our_units(tmp_path):
     assert records["kitti_eigen"] == {"abs_rel": pytest.approx(10.5), "sq_rel_eigen": 0.75, "rmse": 4.5,
                                       "log_rmse": pytest.approx(18.0)}
     assert records["kitti_eigen_benchmark"] == {"abs_rel": 6.84, "sq_rel": 2.7, "mae": 1.5}
+
+
+def write_published(root, models=("base", "fwd")):
+    """The authors' KBR files of ``models`` (3 seeds, `last`, lsqr) copied to ``root/<model>``: a folder not named
+    ``kbr``, as a user's copy of results/kbr/<model> is."""
+    for rel, metrics in json.loads(ABLATION.read_text()).items():
+        if rel.split("/")[0] in models:
+            path = root / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text("".join(f"{k}: {v!r}\n" for k, v in metrics.items()))
+    return root
+
+
+def test_copied_model_folders_of_last_files_make_the_table(tmp_path):
+    root = write_published(tmp_path / "copies")
+    two = [f"A={root / 'base'}", f"B={root / 'fwd'}", "--ref", "A"]
+    code, out = kbr_cli("eval", "table", *two, "--out", tmp_path / "t")
+    assert code == 0, out
+    assert "warning" not in out and "found last lsqr" not in out
+    rows = rows_of((tmp_path / "t" / "table.md").read_text())
+    assert rows["A"][2:4] == ["6.84", "56.17"] and rows["B"][1] == "-0.64"  # the paper's fwd improvement over base
+    # a folder holding both checkpoints outside the authors' experiments: one line naming --ckpt, exit 2
+    (root / "base" / "042" / "results" / "nyud_best_lsqr.yaml").write_text("AbsRel: 12.0\n")
+    code, out = kbr_cli("eval", "table", *two, "--out", tmp_path / "u")
+    assert code == 2 and len(out.strip().splitlines()) == 1, out
+    assert out.startswith("error: A: ") and "both last and best" in out and "--ckpt last or --ckpt best" in out
+    code, out = kbr_cli("eval", "table", *two, "--ckpt", "last", "--out", tmp_path / "v")
+    assert code == 0 and rows_of((tmp_path / "v" / "table.md").read_text())["A"][2:4] == ["6.84", "56.17"]
+
+
+def test_a_nan_in_a_published_file_is_skipped_as_pandas_does(tmp_path):
+    root = write_published(tmp_path / "results" / "kbr", models=("base",))
+    bad = root / "base" / "195" / "results" / "nyud_last_lsqr.yaml"
+    bad.write_text("".join("AbsRel: .nan\n" if line.startswith("AbsRel") else line + "\n"
+                           for line in bad.read_text().splitlines()))
+    import yaml
+
+    seeds = [yaml.safe_load((root / "base" / s / "results" / "nyud_last_lsqr.yaml").read_text())["AbsRel"]
+             for s in ("042", "335")]
+    with pytest.warns(UserWarning, match=r"195/results/nyud_last_lsqr.yaml: AbsRel is NaN: left out"):
+        records = load_results(published_models(root))
+    t = build_table(records, "base")
+    assert t.mean("base", ("nyud", "abs_rel")) == pytest.approx(np.mean(seeds))  # the other seeds, not NaN
+    assert len(t.values["base"][("nyud", "delta_1.25")]) == 3
+    code, out = kbr_cli("eval", "table", "--published", root, "--ref", "base", "--out", tmp_path / "t")
+    assert code == 0 and "nyud_last_lsqr.yaml: AbsRel is NaN" in out
+    assert f"{np.mean(seeds):.2f} ± {np.std(seeds, ddof=1):.2f} (2/3)" in (tmp_path / "t" / "table.md").read_text()
