@@ -24,7 +24,6 @@ both ways. The authors standardise images with the ImageNet mean and std, which 
 from __future__ import annotations
 
 import collections
-import pickle
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ import torch
 
 from kbr.train.config import DepthConfig, parse_config
 from kbr.train.models.encoders import IMAGENET_MEAN, IMAGENET_STD
+from kbr.train.models.weight_files import load_torch
 
 DEPTH_PREFIX = "nets.depth."
 N_LEVELS = 5  # the authors' monodepth decoder: levels i = 4..0
@@ -70,28 +70,14 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Any:
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: the file is not a torch checkpoint, or it needs a global that is not allow-listed (the error
-            names them; such a file could run code when unpickled, so it is never loaded).
+        ValueError: the file is not a torch checkpoint (empty, text, random bytes: the error says which) or a
+            damaged one, or it needs a global that is not allow-listed (``UnsafeFile``: the error names them; such a
+            file could run code when unpickled, so it is never loaded).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
-    try:
-        with torch.serialization.safe_globals(SAFE_GLOBALS + LIGHTNING_GLOBALS):
-            return torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as e:
-        try:
-            names = torch.serialization.get_unsafe_globals_in_checkpoint(path)
-        except Exception:  # a file torch cannot even list: report the original error
-            names = []
-        allowed = {n if isinstance(n, str) else f"{n.__module__}.{n.__qualname__}"
-                   for g in SAFE_GLOBALS + LIGHTNING_GLOBALS for n in ([g[1]] if isinstance(g, tuple) else [g])}
-        names = [n for n in names if n not in allowed] or [str(e).splitlines()[0]]
-        raise ValueError(f"{path}: refused to unpickle {', '.join(names)}: a checkpoint may hold only tensors and "
-                         "plain types (torch.load weights_only=True); this file needs more, so it could run code. "
-                         "Re-save its state_dict in a trusted environment if you trust its source") from None
-    except (RuntimeError, EOFError, OSError) as e:
-        raise ValueError(f"{path}: not a readable torch checkpoint ({str(e).splitlines()[0]})") from None
+    return load_torch(path, SAFE_GLOBALS + LIGHTNING_GLOBALS, map_location=map_location)
 
 
 def _pickle_record(path: str | Path) -> bytes | None:

@@ -49,21 +49,29 @@ def timm_encoder(name: str, pretrained: bool | str, in_chans: int = 3, **kwargs)
 
     Args:
         name: the timm model name.
-        pretrained: where its weights come from (``train.models.weights``: false, true, a timm tag, a path).
+        pretrained: where its weights come from (``train.models.weights``: false, true, a timm tag, a path, a
+            named weights file).
         in_chans: input channels (timm adapts the first convolution of 3-channel weights).
         **kwargs: more arguments of ``timm.create_model``.
 
     Raises:
-        ConfigError: an unknown name or weights, or a model timm cannot build as a feature pyramid.
+        ConfigError: an unknown name or weights, weights that do not fit (the first mismatched key), or a model
+            timm cannot build as a feature pyramid.
     """
     import timm
 
-    from kbr.train.models.weights import timm_args
+    from kbr.train.models.weights import load_layout, timm_args
 
     check_encoder(name)
     model_name, weights = timm_args(name, pretrained)
     try:
-        return timm.create_model(model_name, features_only=True, in_chans=in_chans, **weights, **kwargs)
-    except RuntimeError as e:  # timm: "features_only not implemented for ..."
+        model = timm.create_model(model_name, features_only=True, in_chans=in_chans, **weights, **kwargs)
+    except RuntimeError as e:  # timm: "features_only not implemented for ...", or weights that do not load
+        if "Error(s) in loading state_dict" in str(e):
+            from kbr.train.models.weights import resolve
+
+            resolve(name, pretrained, "pretrained", fetch=False, check=True)  # raises the one line
         raise ConfigError(f"encoder {name!r} cannot be built with features_only=True: {e}") from None
+    load_layout(model, name, pretrained, in_chans)  # a file timm cannot read (EfficientNet-PyTorch layout)
+    return model
 
