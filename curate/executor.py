@@ -23,7 +23,7 @@ from rich.console import Console
 
 from kbr.curate.download.limiter import DownloadLimiter, Limits
 from kbr.curate.status import CRASHED, IO_ERROR, LOST, StageResult
-from kbr.curate.util import die_with_parent, disk_error, release_inherited_locks
+from kbr.curate.util import die_with_parent, disk_error, release_inherited_locks, worker_count
 
 GiB = 1 << 30
 EXECUTORS = ("local", "ray")
@@ -189,7 +189,7 @@ class LocalExecutor:
     name = "local"
 
     def __init__(self, jobs: int = 1, limits: Limits | None = None, retries: int = 3) -> None:
-        self.jobs = jobs
+        self.jobs = worker_count(jobs, jobs)  # never more than the CPUs (the videos: per `map`)
         self.limits = limits or Limits()
         self.retries = retries
         self._manager: _Manager | None = None
@@ -223,7 +223,8 @@ class LocalExecutor:
         todo, error = list(range(len(tasks))), ""
         for _ in range(self.retries + 1):
             broken = []
-            with ProcessPoolExecutor(max_workers=self.jobs, initializer=_worker_init, initargs=(os.getpid(),)) as pool:
+            workers = worker_count(self.jobs, len(todo))  # (the CPUs, the videos left)
+            with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(os.getpid(),)) as pool:
                 futures = {pool.submit(fn, tasks[i]): i for i in todo}
                 for fut in as_completed(futures):
                     i = futures[fut]

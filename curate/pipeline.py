@@ -39,7 +39,7 @@ from kbr.curate.report import stats, write_report
 from kbr.curate.shots.detect import detect_video
 from kbr.curate.state import plans
 from kbr.curate.status import IO_ERROR, OK, RERUN
-from kbr.curate.util import atomic_write_json, read_json, run_lock, sweep_tmp
+from kbr.curate.util import atomic_write_json, read_json, run_lock, sweep_tmp, usable_cpus, worker_count
 
 
 def run_pool(fn: Callable[[T], StageResult], tasks: Sequence[T], ex: Executor, label: str) -> list[StageResult]:
@@ -295,6 +295,9 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
             sweep_tmp(folder)  # leftovers of dead runs (we hold the lock); frame folders are swept per video
         repaired: list[dict] = []
         disk: dict[str, str] = {}  # video_id -> error of the rows a full disk stopped this run
+        if work and cfg.executor == "local" and cfg.jobs > (n := worker_count(cfg.jobs, len(rows))):
+            console.print(f"--jobs {cfg.jobs}: {n} worker process{'es' if n > 1 else ''} ({len(rows)} videos, "
+                          f"{usable_cpus()} CPUs here)", highlight=False)
         if work:
             ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits, cfg.worker_retries, gpu_probe)
             try:

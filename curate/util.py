@@ -99,6 +99,19 @@ def read_json(path: Path) -> Any | None:
         return None
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask: a container's or ``taskset``'s share), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def worker_count(jobs: int, n_items: int) -> int:
+    """The processes or threads ``--jobs`` gives over `n_items`: never more than the items or the usable CPUs."""
+    return max(1, min(jobs, n_items, usable_cpus()))
+
+
 def pid_alive(pid: int) -> bool:
     """Whether a process with this id exists on this machine."""
     if pid <= 0:

@@ -29,7 +29,7 @@ from kbr.curate.index import index_problem, read_config
 from kbr.curate.manifest import ManifestRow
 from kbr.curate.shots.detect import DetectParams, Thresholds
 from kbr.curate.status import OK
-from kbr.curate.util import atomic_write_json, read_json, run_lock
+from kbr.curate.util import atomic_write_json, read_json, run_lock, worker_count
 
 
 class VerifyError(ValueError):
@@ -54,7 +54,7 @@ def decode_problem(path: Path, width: int | None = None, height: int | None = No
 def check_images(root: Path, frames, jobs: int = 2) -> dict[str, dict[str, str]]:
     """``{video_id: {path: why}}`` of the images (rows of a frames table) that fail `decode_problem`."""
     rows = frames.select(["video_id", "path", "width", "height"]).to_pylist()
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+    with ThreadPoolExecutor(max_workers=worker_count(jobs, max(1, len(rows)))) as pool:  # never more than the CPUs
         problems = pool.map(lambda r: decode_problem(Path(root) / r["path"], r["width"], r["height"]), rows,
                             chunksize=64)
         bad: dict[str, dict[str, str]] = {}

@@ -25,7 +25,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from kbr.curate.index import FRAMES, VIDEOS, index_dir, write_index
-from kbr.curate.util import commit, die_with_parent, run_lock, sweep_tmp, tmp_name
+from kbr.curate.util import commit, die_with_parent, run_lock, sweep_tmp, tmp_name, worker_count
 
 SPLIT_FILES = {"train": "train_files.txt", "val": "val_files.txt", "test": "test_files.txt"}
 PRECEDENCE = ("test", "val", "train")  # a frame listed in two split files keeps the first: test is never a target
@@ -195,7 +195,7 @@ def check_target(data_dir: Path, kind: str) -> None:
 def _probe_all(tasks: list[tuple[str, str | None, int]], jobs: int) -> list[tuple[int, int, int, str | None]]:
     from concurrent.futures.process import BrokenProcessPool
 
-    jobs = min(jobs, len(tasks), os.cpu_count() or 1)  # never more processes than images or CPUs
+    jobs = worker_count(jobs, len(tasks))  # never more processes than images or CPUs
     if jobs <= 1:
         return [probe(t) for t in tasks]
     out: list[tuple[int, int, int, str | None]] = []
