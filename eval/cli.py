@@ -211,7 +211,8 @@ def table_cmd(
 def convert_cmd(
     dataset: Annotated[str, typer.Argument(help="kitti_eigen_benchmark | kitti_eigen | kitti_eigen_zhou | syns_val | "
                                            "syns_test | ddad | diode_indoors | diode_outdoor | sintel | nyud | tum | "
-                                           "mannequin")],
+                                           "mannequin | rgbd (your own images and depth maps: --opt depth_scale=N, "
+                                           "min_depth, max_depth, dataset; docs/evaluation.md)")],
     src: Annotated[Path, typer.Argument(help="the dataset's root, as unpacked from its official archives")],
     out: Out = Path("targets.npz"),
     split: Annotated[Path | None, typer.Option("--split", help="split file (each dataset's default and format: "

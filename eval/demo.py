@@ -7,7 +7,8 @@ fronto-parallel board) seen by a pinhole camera with known K, so every pixel's d
 2. predicts with a tiny TorchScript model (``row_prior``: disparity grows linearly below the horizon, the
    classic ground-plane prior) through ``kbr eval predict``'s code path, with visualisations;
 3. adds a fixed synthetic prediction (``noisy_depth``: the true disparity times a smooth error field, two
-   seeds) to show seeds -> mean +- std;
+   seeds) to show seeds -> mean +- std, drawn beside the ground truth and its error (``eval.panel``,
+   ``OUT/viz/noisy_depth``);
 4. scores both (least squares) and writes the table (``OUT/tables/table.{md,tex,csv,png}``).
 
 ``--index`` (a curated ``frames.parquet``) also runs the TorchScript model on the held-out (``split == val``)
@@ -101,7 +102,8 @@ def run(out: Path, n: int = 6, hw: tuple[int, int] = (96, 320), index: Path | No
     """Run the whole demo into ``out``; returns the written table paths."""
     from PIL import Image
 
-    from kbr.eval.predict import save_preds, write_viz
+    from kbr.eval.panel import write_panels
+    from kbr.eval.predict import save_preds
     from kbr.eval.render import write_table
     from kbr.eval.runner import run_predict, run_score
     from kbr.eval.table import build_table, load_results
@@ -126,7 +128,7 @@ def run(out: Path, n: int = 6, hw: tuple[int, int] = (96, 320), index: Path | No
         save_preds(out / "preds" / f"noisy_depth_seed{seed}.npz", pred)
         run_score(out / "preds" / f"noisy_depth_seed{seed}.npz", targets,
                   out / "results" / "noisy_depth" / f"seed{seed}" / "demo.json", max_depth=80.0, model="noisy_depth")
-    write_viz(out / "viz" / "noisy_depth", paths, noisy_prediction(depth, 0))
+    write_panels(out / "viz" / "noisy_depth", paths, noisy_prediction(depth, 0), depths=depth)
 
     if index is not None and Path(index).is_file():
         frames = held_out_frames(index)

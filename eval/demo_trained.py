@@ -10,7 +10,8 @@ benchmark converter. Then, through the same library calls as ``kbr eval predict|
    what a collapsed net predicts, and the floor a trained net must clear) and ``row_prior`` (disparity grows
    linearly from the image centre to the top and bottom rows: a hand-made corridor prior);
 3. writes the table (``OUT/tables/table.{md,tex,csv,png}``, the constant as the reference row) and a panel
-   ``OUT/panel.png``: input | ground truth | prediction for a few held-out frames.
+   ``OUT/panel.png``: input | prediction | ground truth | AbsRel error, labelled, with colour bars, for a few
+   held-out frames.
 
 It returns (and prints) a verdict: the trained model's AbsRel against the constant's. A model that does not beat
 the constant clearly (at most ``LEARNED`` = 0.9x its AbsRel) is reported in red, and the exit status is 1, so a
@@ -62,22 +63,23 @@ def held_out(data: Path) -> tuple[list[Path], list[int]]:
 
 
 def panel(path: Path, images: list[Path], depth: np.ndarray, pred: np.ndarray, n: int = PANEL_FRAMES) -> Path:
-    """Write ``input | ground truth | prediction`` rows (disparity colourised, each map on its own range)."""
+    """Write labelled rows ``input | prediction | ground truth | bar | AbsRel error | bar`` (``eval.panel``).
+
+    The prediction is aligned to the ground truth as it is scored (least squares, median scaling where that fit is
+    degenerate) and drawn on the ground truth's disparity range, so equal colours are equal depths.
+    """
     from PIL import Image
 
-    from kbr.eval.viz import colourise
+    from kbr.eval.panel import panel_row, stack_rows
+    from kbr.eval.predict import read_image
+    from kbr.eval.score import ScoreConfig
 
+    cfg = ScoreConfig(max_depth=80.0, cloud=False, fallback="median")
     picks = np.linspace(0, len(images) - 1, min(n, len(images))).round().astype(int)
-    rows = []
-    for i in picks:
-        img = np.asarray(Image.open(images[i]).convert("RGB"))
-        h, w = img.shape[:2]
-        gt = colourise(np.where(depth[i] > 0, 1 / np.maximum(depth[i], 1e-6), 0))
-        pr = np.asarray(Image.fromarray(colourise(pred[i])).resize((w, h), Image.Resampling.BILINEAR))
-        rows.append(np.concatenate([img, gt, pr], 1))
+    rows = [panel_row(read_image(images[i]), pred[i], depth[i], cfg) for i in picks]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(np.concatenate(rows, 0)).save(path)
+    Image.fromarray(stack_rows(rows)).save(path)
     return path
 
 

@@ -163,6 +163,28 @@ def _aligned(pred: np.ndarray, depth: np.ndarray, mask: np.ndarray, cfg: ScoreCo
     return np.clip(aligned, cfg.min_depth, hi), scale, shift, reason
 
 
+def aligned_prediction(pred: np.ndarray, depth: np.ndarray, cfg: ScoreConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The prediction as scoring sees it: resized to the target, aligned and clipped, with the pixels it is scored on.
+
+    Args:
+        pred: (h, w) scaled disparity.
+        depth: (H, W) target depth in metres, 0 = invalid.
+        cfg: the protocol (alignment, depth range, crop).
+
+    Returns:
+        (aligned depth (H, W) float32, mask (H, W) bool); the mask is empty when no pixel is valid.
+
+    Raises:
+        DegenerateAlignment: the fit is ill-posed and ``cfg.fallback`` cannot align it either.
+    """
+    pred = resize_to(pred, depth.shape)
+    pred = np.where(np.isfinite(pred), pred, 0).astype(np.float32)
+    mask = valid_mask(depth, cfg) & (pred > 0)
+    if not mask.any():
+        return np.zeros_like(pred), mask
+    return _aligned(pred, depth, mask, cfg)[0], mask
+
+
 def _cloud(aligned, depth, mask, K, cfg: ScoreConfig, index: int) -> tuple[dict[str, float], int]:
     if K is None:
         raise ValueError(f"item {index}: point-cloud metrics need K")

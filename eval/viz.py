@@ -53,10 +53,12 @@ def colourise(disp: np.ndarray, cmap: str = "turbo", vmin: float | None = None, 
     return rgb
 
 
-def colour_bar(height: int, lo: float, hi: float, cmap: str = "turbo", width: int = 64) -> np.ndarray:
+def colour_bar(height: int, lo: float, hi: float, cmap: str = "turbo", width: int = 64, label: str = "disp"
+               ) -> np.ndarray:
     """A (height, width, 3) uint8 vertical colour bar, ``hi`` at the top, labelled with its ends and middle.
 
-    The labels read ``disp <value>``: the scaled disparity the prediction NPZ holds (near = high = warm).
+    ``label`` names the values: ``disp`` (the default) is the scaled disparity the prediction NPZ holds (near = high =
+    warm); ``eval.panel`` passes ``disp 1/m`` and ``AbsRel %``.
     """
     import matplotlib
     from PIL import Image, ImageDraw
@@ -69,6 +71,6 @@ def colour_bar(height: int, lo: float, hi: float, cmap: str = "turbo", width: in
     for frac, value in ((0.0, hi), (0.5, 0.5 * (lo + hi)), (1.0, lo)):
         y = int(round(frac * (height - 10)))
         draw.text((16, y), f"{value:.3g}", fill=(0, 0, 0))
-    if height >= 60:
-        draw.text((16, int(round(0.25 * (height - 10)))), "disp", fill=(90, 90, 90))
+    if height >= 60 and label:
+        draw.text((16, int(round(0.25 * (height - 10)))), label, fill=(90, 90, 90))
     return np.asarray(canvas)

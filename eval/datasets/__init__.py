@@ -29,6 +29,7 @@ CONVERTERS = {
     "nyud": "kbr.eval.datasets.nyud",
     "tum": "kbr.eval.datasets.tum",
     "mannequin": "kbr.eval.datasets.mannequin",
+    "rgbd": "kbr.eval.datasets.rgbd",  # your own images beside depth maps (docs/evaluation.md)
 }
 
 
