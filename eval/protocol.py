@@ -62,6 +62,13 @@ DIFFERENCES: tuple[Difference, ...] = (
                "far points seen through near ones stay in the ground truth where the index groups two pixels; the "
                "Garg crop removes the edge columns where that happens",
                "slowtv_monodepth `src/devkits/kitti_raw.py` `points2depth`, monodepth2 `kitti_utils.py` `sub2ind`"),
+    Difference("kitti_calib", "KITTI Eigen calibration arithmetic (convert)",
+               "`calib_*.txt` parsed as float32 and `[R|T]` built in float32, the products in float64",
+               "float64 throughout",
+               "in float64 about one velodyne point in 27,000 rounds into the next pixel (60 of 1.6 million random "
+               "returns with the 2011_09_26 calibration), so those pixels differ from the authors' ground truth",
+               "slowtv_monodepth `src/devkits/kitti_raw.py` `load_dict`, `load_calib`, `src/tools/geometry.py` "
+               "`T_from_Rt`"),
     Difference("nyud_crop", "NYUD-v2 crop (score)",
                "the Eigen crop (rows 0.408-0.992 H, cols 0.036-0.964 W)",
                "the NYUD border crop (rows 45:471, cols 41:601 at 480x640)",
