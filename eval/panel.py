@@ -116,7 +116,8 @@ def write_panels(folder: Path, images: Iterable, pred, names: Sequence[str] | No
         cmap: a matplotlib colour map.
         vmin: the disparity at the bottom of the colour map for every image (default: each image's percentiles).
         vmax: the disparity at the top.
-        cfg: the ``eval.score.ScoreConfig`` to align with (see ``panel_row``).
+        cfg: the ``eval.score.ScoreConfig`` to align with (see ``panel_row``); default for ``Targets`` of a known
+            dataset: its depth cap and crop under its protocol, as ``kbr eval score`` applies them.
 
     Returns:
         The written paths.
@@ -124,8 +125,13 @@ def write_panels(folder: Path, images: Iterable, pred, names: Sequence[str] | No
     from PIL import Image
 
     from kbr.eval.predict import read_image
+    from kbr.eval.score import ScoreConfig
     from kbr.eval.targets import Targets
 
+    if cfg is None and isinstance(depths, Targets) and depths.spec is not None:
+        protocol = depths.protocol or "kbr"
+        cfg = ScoreConfig(max_depth=depths.spec.max_depth, crop=depths.spec.crop_for(protocol), cloud=False,
+                          fallback="median", protocol=protocol)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = []

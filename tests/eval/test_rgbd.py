@@ -157,6 +157,11 @@ def test_panels_show_ground_truth_and_error_with_labels(tmp_path, scene):
     assert (body[:5, 3 * w + 64:4 * w + 64] == GREY).all()  # the error where there is no ground truth
     # the prediction is drawn aligned: nearly the ground truth's colours where it is valid
     assert np.abs(body[5:, w:2 * w].astype(int) - body[5:, 2 * w:3 * w].astype(int)).mean() < 12
+    # targets of a known dataset: its crop, as scoring applies it (KITTI Eigen: the Garg crop), greys the rest
+    kitti = np.asarray(Image.open(write_panels(tmp_path / "k", images[:1], pred[:1],
+                                               depths=Targets(depth[:1], K[:1], dataset="kitti_eigen"))[0]))[LABEL_H:]
+    assert (kitti[: int(0.4 * h), 3 * w + 64:4 * w + 64] == GREY).all()
+    assert not (kitti[int(0.6 * h), 3 * w + 64 + w // 2] == GREY).all()
     # without ground truth: input | prediction | bar, labelled
     plain = np.asarray(Image.open(write_panels(tmp_path / "p", images[:1], pred[:1])[0]))
     assert plain.shape == (LABEL_H + h, 2 * w + 64, 3)
