@@ -2,11 +2,13 @@
 
 A model, whatever its origin, is wrapped as a callable ``(B, 3, H, W) float32 in [0, 1] -> (B, H', W')``
 scaled disparity. Loaders are tried in registration order; the first whose ``detect(path)`` is true loads it.
-TorchScript is registered at import. Two loaders from ``train`` are registered on the first :func:`load_model`,
-tried before TorchScript: ``kbr`` (``train.export``: the ``train`` package's ``last.pt``/``best.pt``) and
-``lightning`` (``train.checkpoints``: the PyTorch Lightning checkpoint the KBR authors published, ``kbr.ckpt``,
-whose depth net is mapped onto ours). ``eval`` depends on ``train``, never the other way round; an eval-only
-install without ``train`` skips them. Checkpoints are unpickled with ``torch.load(weights_only=True)``.
+TorchScript and ONNX (on onnxruntime, where it is installed) are registered at import; a model that ``kbr train
+export`` wrote carries its input size (``eval.sizes.export_record``), at which every image is fed. Two loaders
+from ``train`` are registered on the first :func:`load_model`, tried before TorchScript: ``kbr`` (``train.export``:
+the ``train`` package's ``last.pt``/``best.pt``) and ``lightning`` (``train.checkpoints``: the PyTorch Lightning
+checkpoint the KBR authors published, ``kbr.ckpt``, whose depth net is mapped onto ours). ``eval`` depends on
+``train``, never the other way round; an eval-only install without ``train`` skips them. Checkpoints are
+unpickled with ``torch.load(weights_only=True)``.
 
 Resizing: for a benchmark (a targets NPZ) images are resized as the authors' evaluation datasets do (PIL
 bilinear on the 8-bit image, e.g. slowtv_monodepth ``src/datasets/kitti_raw.py`` ``_load_image``); for a folder
@@ -87,6 +89,35 @@ def load_torchscript(path: Path, device: str = "cpu") -> Callable:
 
 
 register_loader("torchscript", is_torchscript, load_torchscript, first=False)
+
+def is_onnx(path: Path) -> bool:
+    """True for an ``.onnx`` file (ONNX has no magic number: its suffix says it)."""
+    return Path(path).suffix.lower() == ".onnx"
+
+
+class OnnxModel:
+    """An ONNX depth model on onnxruntime, called like a torch module: (B, 3, H, W) tensor -> its output tensor."""
+
+    def __init__(self, path: Path, device: str = "cpu"):
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise ValueError(f"{path}: an ONNX model needs onnxruntime (pip install onnxruntime)") from None
+        providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if str(device).startswith("cuda") else [
+            "CPUExecutionProvider"]
+        available = set(ort.get_available_providers())
+        self.session = ort.InferenceSession(str(path), providers=[p for p in providers if p in available])
+        self.input = self.session.get_inputs()[0].name
+
+    def __call__(self, x):
+        """Run the model on a batch ``x`` (a torch tensor); the output is a torch tensor on ``x``'s device."""
+        import torch
+
+        y = self.session.run(None, {self.input: x.detach().float().cpu().numpy()})[0]
+        return torch.from_numpy(y).to(x.device)
+
+
+register_loader("onnx", is_onnx, OnnxModel, first=False)
 
 
 def _register_train_loader() -> None:

@@ -102,7 +102,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
             datasets do (PIL bilinear on the 8-bit image); for a folder: each image at the size rule of the
             authors' ``api/quickstart/run.py`` (``eval.sizes.quickstart_size``: landscape 640 wide, portrait 384
             high), resized as it does (torch bilinear on the float image). Our own checkpoints scale these rules
-            to the size they were trained at (``data.size``). Mixed sizes are saved padded with ``shape``
+            to the size they were trained at (``data.size``); a model of ``kbr train export`` takes every image at
+            the input size it records (``eval.sizes.export_record``). Mixed sizes are saved padded with ``shape``
             (``eval.predict.save_preds``); ``size`` in the NPZ is (2,) or, mixed, (N, 2).
         viz: if given, write input | colourised disparity | colour bar PNGs into this folder.
         batch_size: images per forward pass.
@@ -118,12 +119,15 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         ValueError: an input that is neither a folder nor a targets NPZ with images.
     """
     from kbr.eval.predict import load_model, predict, save_preds, write_viz
-    from kbr.eval.sizes import default_sizes, trained_size
+    from kbr.eval.sizes import default_sizes, export_record, trained_size
 
     device = resolve_device(device)
     sources, names, targets = _inputs(input_)
     resample = "pil" if targets is not None else "torch"
-    if size is None:
+    exported = export_record(ckpt) if size is None and Path(ckpt).is_file() else None
+    if exported is not None:  # a model of `kbr train export`: traced at one input size
+        sizes = [tuple(int(x) for x in exported["input_size"])] * len(sources)
+    elif size is None:
         spec = targets.spec if targets is not None else None
         trained = trained_size(ckpt) if Path(ckpt).is_file() else None
         sizes = default_sizes(sources, spec.size if spec else None, trained, folder=targets is None)

@@ -1,4 +1,6 @@
-"""Network input sizes: the authors' quickstart rule for any image, the benchmarks' sizes, a checkpoint's own.
+"""Network input sizes: the authors' quickstart rule, the benchmarks' sizes, a checkpoint's own, an export's one.
+
+An exported model (``kbr train export``) was traced at one input size, which its record holds (``export_record``).
 
 ``default_sizes`` is what ``kbr eval predict`` uses when ``--size`` is not given (see ``eval.runner.run_predict``):
 one size per image, so a folder of mixed sizes and orientations is predicted image by image at its own size.
@@ -6,10 +8,13 @@ one size per image, so a folder of mixed sizes and orientations is predicted ima
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+EXPORT_RECORD = "kbr.json"  # what `kbr train export` records inside the file (kbr.train.export_model.RECORD)
 
 
 def quickstart_size(h: int, w: int, width: int = 640, height: int = 384) -> tuple[int, int]:
@@ -57,6 +62,42 @@ def trained_size(path: Path) -> tuple[int, int] | None:
     cfg = load_checkpoint(path).get("config") or {}
     size = (cfg.get("data") or {}).get("size") if isinstance(cfg, dict) else None
     return (int(size[0]), int(size[1])) if size and len(size) == 2 else None
+
+
+def export_record(path: Path) -> dict | None:
+    """The record ``kbr train export`` wrote with a model (input size, mean and std, depth range, source), or None.
+
+    Read from inside the file (a TorchScript archive's extra file ``kbr.json``), else from beside it
+    (``<path>.json``), else from an ONNX model's metadata (with onnxruntime installed).
+    """
+    import json
+
+    from kbr.eval.predict import is_onnx
+
+    path = Path(path)
+    text = None
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = [n for n in z.namelist() if n.endswith(f"/extra/{EXPORT_RECORD}")]
+            text = z.read(names[0]).decode() if names else None
+    except (zipfile.BadZipFile, OSError):
+        pass
+    side = Path(f"{path}.json")
+    if text is None and side.is_file():
+        text = side.read_text()
+    if text is None and is_onnx(path):
+        try:
+            import onnxruntime as ort
+
+            text = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).get_modelmeta() \
+                .custom_metadata_map.get(EXPORT_RECORD)
+        except Exception:  # no onnxruntime, or not a model it reads: no record
+            text = None
+    try:
+        rec = json.loads(text) if text else None
+    except ValueError:
+        return None
+    return rec if isinstance(rec, dict) and "input_size" in rec else None
 
 
 def default_sizes(sources: Sequence, spec_size: tuple[int, int] | None = None,

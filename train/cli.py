@@ -1,8 +1,9 @@
-"""``kbr train``: fit KBR-style models from curated datasets.
+"""``kbr train``: fit KBR-style models from curated datasets, export a trained depth net.
 
 Exit status: 0 on success (and for a resumed run that had already finished), 2 on invalid input (unknown config,
-bad override, unknown encoder, unusable dataset, a resume that would change the schedule), 130 / 143 when SIGINT /
-SIGTERM stopped the run (after saving ``last.pt``: the same command resumes).
+bad override, unknown encoder, unusable dataset, a resume on other data or one that would change the schedule, an
+export that would overwrite a file), 130 / 143 when SIGINT / SIGTERM stopped the run (after saving ``last.pt``: the
+same command resumes).
 """
 
 from __future__ import annotations
@@ -12,8 +13,8 @@ from typing import Annotated
 
 import typer
 
-app = typer.Typer(help="Train KBR-style self-supervised depth models on curated datasets.", no_args_is_help=True,
-                  add_completion=False)
+app = typer.Typer(help="Train KBR-style self-supervised depth models on curated datasets, export them.",
+                  no_args_is_help=True, add_completion=False)
 Opt = typer.Option
 
 
@@ -80,7 +81,7 @@ def fit(
 
     try:
         summary = run_fit(cfg, data, out, device=device, max_steps=max_steps, resume=not no_resume,
-                          progress=not no_progress, init=init,
+                          progress=not no_progress, init=init, config_name=config,
                           init_nets=tuple(x.strip() for x in (init_nets or "depth,pose").split(",") if x.strip()))
     except (ConfigError, DataError) as e:
         raise _fail(str(e)) from None
@@ -105,14 +106,59 @@ def _summary(s: dict, out: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"kbr train: {out}")
-    for k in ("steps", "epoch", "skipped", "loss", "best", "samples_per_s", "seconds", "resumed", "world_size"):
-        v = s[k]
-        t.add_row(k, f"{v}/{s['epochs']}" if k == "epoch" else f"{v:.4g}" if isinstance(v, float) else str(v))
+    t = Table(title=f"kbr train: {out}", show_header=False)
+    if s.get("best_step") is not None:
+        best = f"{s['best']:.4g} (step {s['best_step']})"
+    else:  # no validation point reached yet: no best.pt
+        nxt = s.get("next_validation")
+        best = f"none yet (the first validation is at step {nxt})" if nxt is not None else "none"
+    for k, v in (("steps", s["steps"]), ("epoch", f"{s['epoch']}/{s['epochs']}"), ("skipped", s["skipped"]),
+                 ("loss", s["loss"]), ("best", best), ("samples/s", s["samples_per_s"]), ("seconds", s["seconds"]),
+                 ("resumed", s["resumed"]), ("world size", s["world_size"])):
+        t.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
     console = Console()
     console.print(t)
     for message in s.get("warnings", []):  # a collapsed run still lowers its loss: these say so
         console.print(f"[yellow]warning: {message}", highlight=False, markup=True)
+
+
+@app.command("export")
+def export(
+    ckpt: Annotated[Path, typer.Argument(help="a kbr train checkpoint (RUN/best.pt or RUN/last.pt) or the KBR "
+                                              "authors' Lightning kbr.ckpt")],
+    format_: Annotated[str, Opt("--format", help="torchscript (torch.jit.load, no kbr needed) or onnx (needs "
+                                                  "onnx and onnxscript; onnxruntime runs it)")] = "torchscript",
+    out: Annotated[Path | None, Opt("--out", help="the file to write (default: beside CKPT, e.g. "
+                                                  "RUN/best.torchscript.pt); its record goes to OUT.json")] = None,
+    size: Annotated[str | None, Opt("--size", help="the input HxW it is traced and checked at (default: the size "
+                                                   "the checkpoint was trained at, data.size)")] = None,
+    force: Annotated[bool, Opt("--force", help="overwrite OUT and OUT.json when they exist")] = False,
+) -> None:
+    """Export the depth net as a model that runs without kbr: (B,3,H,W) RGB in [0,1] -> (B,1,H,W) disparity.
+
+    The input size, the ImageNet mean and std (applied inside) and the depth range are recorded in OUT.json and
+    inside the file; `kbr eval predict OUT` reads them.
+    """
+    hw = None
+    if size is not None:
+        try:
+            hw = tuple(int(x) for x in size.lower().split("x"))
+        except ValueError:
+            hw = ()
+        if len(hw) != 2 or min(hw) < 1:
+            raise _fail(f"--size {size!r}: expected HxW, e.g. 384x640")
+    from kbr.train.export_model import ExportError, export_model
+
+    try:
+        path, rec = export_model(ckpt, out, format_, hw, force)
+    except ExportError as e:
+        raise _fail(str(e)) from None
+    h, w = rec["input_size"]
+    label = {"torchscript": "TorchScript", "onnx": "ONNX"}[rec["format"]]
+    diff = rec["max_abs_difference"]
+    checked = f"{diff:.2g} from the checkpoint's net" if diff is not None else "not checked (no onnxruntime)"
+    typer.echo(f"{path}: {label}, input 1x3x{h}x{w} RGB in [0, 1] (any batch), output scaled disparity, depth "
+               f"{rec['min_depth']:g}-{rec['max_depth']:g}; max difference {checked}; record in {path}.json")
 
 
 @app.command("configs")

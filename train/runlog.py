@@ -150,7 +150,7 @@ class RunLog:
         if self.bar is not None:
             self.bar.update(self.task, completed=rec["step"],
                             info=f"epoch {rec['epoch']}/{self.epochs} loss {rec['loss']:.4f} "
-                                 f"{rec['samples_per_s']:.1f} img/s")
+                                 f"{rec['samples_per_s']:.1f} samples/s")
 
     def progress_line(self, rec: dict) -> str:
         """``step 20/300 (epoch 1/6): loss 0.1234, 8.1 samples/s, 0:04:10 left``, the time left from this run's pace."""
@@ -158,6 +158,31 @@ class RunLog:
         left = (self.total - rec["step"]) * (time.monotonic() - self.t0) / max(done, 1)
         return (f"step {rec['step']}/{self.total} (epoch {rec['epoch']}/{self.epochs}): loss {rec['loss']:.4f}, "
                 f"{rec['samples_per_s']:.1f} samples/s, {_clock(left)} left")
+
+    def validation(self, step: int, epoch: int, score: float, per: dict[str, float], saved: Path | None,
+                   best: float, best_step: int | None) -> None:
+        """Print a validation's score on rank 0 (its record is :meth:`write`'s), and where the best one is.
+
+        ``validation at step 4 (epoch 1/6): val_loss 0.0490 (corridor 0.0490); the best so far: saved RUN/best.pt``,
+        or ``...; the best is 0.0350 at step 8``; without val frames the score is the epoch's mean train loss, and
+        the line says so.
+
+        Args:
+            step: the step validated.
+            epoch: its 1-based epoch.
+            score: the validation loss (the mean over val sets), or the epoch's mean train loss when ``per`` is empty.
+            per: each val set's loss.
+            saved: the ``best.pt`` this score was saved to, or None when it is not the best.
+            best: the best score so far.
+            best_step: its step.
+        """
+        if self.file is None:
+            return
+        what = (f"val_loss {score:.4f} ({', '.join(f'{k} {v:.4f}' for k, v in per.items())})" if per else
+                f"no val frames: the epoch's mean train loss {score:.4f}")
+        where = (f"the best so far: saved {saved}" if saved is not None else
+                 f"the best is {best:.4f} at step {best_step}")
+        print(f"validation at step {step} (epoch {epoch}/{self.epochs}): {what}; {where}", flush=True)
 
     def image(self, step: int, capture: dict | None) -> None:
         """Write the panel of a captured forward pass (`panel`); None or no TensorBoard is a no-op."""

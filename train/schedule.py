@@ -66,7 +66,8 @@ def describe_schedule(cfg: Config, specs: Sequence[DatasetSpec], batches_per_epo
     """What a run will do, printed at its start.
 
     Each dataset's per-dataset values with the table key that gave them, then the schedule (steps an epoch, in
-    all, the drop), this run's steps and its first validation.
+    all, the drop), this run's steps and its first validation point (each epoch's end and the schedule's end; a
+    ``--max-steps`` stop before it writes ``last.pt`` only).
 
     Args:
         cfg: the run's config.
@@ -90,11 +91,14 @@ def describe_schedule(cfg: Config, specs: Sequence[DatasetSpec], batches_per_epo
                    f"(data.n_per_epoch.{lookup_key(d.n_per_epoch, s.name)}), support gap up to "
                    f"{lookup(s.k_max, s.name)} (data.k_max.{lookup_key(s.k_max, s.name)}; a category's entry first)")
     per_epoch = math.ceil(batches_per_epoch / o.accumulate)
-    first_val = min(stop, (start // per_epoch + 1) * per_epoch)
+    first_val = min(total, (start // per_epoch + 1) * per_epoch)  # validation points are the schedule's alone
     epochs = math.ceil(total / per_epoch)
     out.append(f"schedule: {batches_per_epoch} batches of {d.batch_size} x {world} process(es) an epoch = "
                f"{per_epoch} optimizer steps (optim.accumulate {o.accumulate}); {epochs} epochs = {total} steps, "
                f"lr x{o.drop_gamma} from step {drop_at}")
-    out.append(f"this run: steps {start + 1}..{stop}; validation and best.pt at each epoch's end (the first at step "
-               f"{first_val}); last.pt every {t.ckpt_every} steps and at the end; Ctrl-C or SIGTERM saves last.pt")
+    points = "each epoch's end" + (f" and the schedule's (step {total})" if total % per_epoch else "")
+    first = f"the first at step {first_val}" + (f", after this run stops at step {stop}: it writes last.pt only"
+                                                if first_val > stop else "")
+    out.append(f"this run: steps {start + 1}..{stop}; validation and best.pt at {points} ({first}); last.pt every "
+               f"{t.ckpt_every} steps and at the end; Ctrl-C or SIGTERM saves last.pt")
     return out

@@ -21,6 +21,7 @@ from kbr.train.checkpoints import load_checkpoint
 from kbr.train.config import Config, ConfigError, DataConfig, OptimConfig, TrainConfig, parse_config
 from kbr.train.distributed import all_gather_object, dist_env
 from kbr.train.objective import KBRModel
+from kbr.train.provenance import data_changes
 from kbr.train.schedule import lr_lambda, param_groups
 
 CKPT_FORMAT = 1
@@ -53,9 +54,12 @@ def new_state() -> dict:
 
     ``epoch`` counts the epochs completed and ``batch_in_epoch`` the loader batches (micro-batches
     under ``optim.accumulate``) done of the next one, ``step`` the optimizer steps; the 1-based
-    epoch users see is :func:`current_epoch`.
+    epoch users see is :func:`current_epoch`. ``best`` is the lowest score so far and ``best_step`` its step (None
+    before the first validation); ``epoch_losses`` the finite step losses of the epoch under way (its score when no
+    dataset has val frames), so a run resumed mid-epoch scores the epoch as the run never stopped does.
     """
-    return {"step": 0, "epoch": 0, "batch_in_epoch": 0, "best": math.inf, "skipped": 0}
+    return {"step": 0, "epoch": 0, "batch_in_epoch": 0, "best": math.inf, "best_step": None, "skipped": 0,
+            "epoch_losses": []}
 
 
 def current_epoch(state: dict) -> int:
@@ -80,6 +84,8 @@ class Run:
         drop_at: the step of the learning-rate drop.
         interrupted: the signal this process was sent (``train.interrupt``), or None.
         stop: some process was interrupted: every process stops after this step (agreed in ``train_step``).
+        provenance: what made the run (``train.provenance``): ``data`` (one record per dataset) and ``sessions`` (one
+            per ``fit`` call); saved in both checkpoints and ``config.yaml``.
     """
 
     cfg: Config
@@ -94,6 +100,7 @@ class Run:
     drop_at: int = 0
     interrupted: str | None = None
     stop: bool = False
+    provenance: dict = field(default_factory=dict)
 
     @property
     def optim(self) -> OptimConfig:
@@ -145,17 +152,25 @@ def build_run(cfg: Config, device: torch.device, total: int, drop_at: int,
 def resume_run(run: Run, path: Path) -> None:
     """Restore ``run`` from a :func:`save_run` checkpoint (before the DDP wrapper is made).
 
-    Restores the nets, optimizer, scheduler, scaler, loop counters and this rank's RNG states.
+    Restores the nets, optimizer, scheduler, scaler, loop counters, this rank's RNG states and the sessions of
+    ``provenance`` (``run.provenance["data"]``, this call's data, must be the checkpoint's).
 
     Raises:
-        ConfigError: ``path`` is not a full training state (a ``best.pt``), a value of ``optim`` differs from the
-            run's (:func:`optim_changes`), or the run's learning-rate schedule differs from ``run``'s (another
-            batch size or number of processes).
+        ConfigError: ``path`` is not a full training state (a ``best.pt``), the data is not the run's
+            (``train.provenance.data_changes``), a value of ``optim`` differs from the run's (:func:`optim_changes`),
+            or the run's learning-rate schedule differs from ``run``'s (another batch size or number of processes).
     """
     rank = dist_env()[0]
     ck = load_checkpoint(path)  # weights_only=True (train/checkpoints.py)
     if "optimizer" not in ck:
         raise ConfigError(f"{path}: holds weights only, not a training state to resume from")
+    record = ck.get("provenance") or {}
+    changed = (data_changes(record["data"], run.provenance["data"]) if "data" in record and "data" in run.provenance
+               else [])
+    if changed:  # a checkpoint from before the record has nothing to compare
+        raise ConfigError(f"{path}: resuming on other data ({'; '.join(changed)}): resume with the run's data "
+                          f"(resolved.data in {path.parent / 'config.yaml'}), or train on the new data in a new run "
+                          f"that starts from these weights: --init {path} --out NEW")
     changed = optim_changes(parse_config(ck["config"], f"{path}: its config"), run.cfg)
     if changed:
         raise ConfigError(f"{path}: resuming with another optimiser or schedule ({'; '.join(changed)}): resume with "
@@ -174,7 +189,8 @@ def resume_run(run: Run, path: Path) -> None:
     run.optimizer.load_state_dict(ck["optimizer"])
     run.scheduler.load_state_dict(ck["scheduler"])
     run.scaler.load_state_dict(ck["scaler"])
-    run.state = {k: ck[k] for k in run.state}
+    run.state = {k: ck.get(k, v) for k, v in run.state.items()}  # a counter an older checkpoint lacks: its start
+    run.provenance["sessions"] = list(record.get("sessions") or [])
     set_rng_state(ck["rng"][rank] if rank < len(ck["rng"]) else ck["rng"][0])
 
 
@@ -193,7 +209,8 @@ def save_run(run: Run, path: Path) -> None:
     """Checkpoint the full training state of ``run`` (``last.pt``); every rank calls it, rank 0 writes.
 
     The checkpoint holds ``kbr_format``, ``kind`` (``state``), the config, both nets, optimizer, scheduler,
-    scaler, every rank's RNG states (gathered), the schedule (``total``, ``drop_at``) and the loop counters.
+    scaler, every rank's RNG states (gathered), the schedule (``total``, ``drop_at``), the loop counters and
+    ``provenance`` (``train.provenance``: the data, and the sessions that trained the run).
     """
     rngs = all_gather_object(rng_state())
     if dist_env()[0] == 0:
@@ -202,17 +219,19 @@ def save_run(run: Run, path: Path) -> None:
                                "optimizer": run.optimizer.state_dict(), "scheduler": run.scheduler.state_dict(),
                                "scaler": run.scaler.state_dict(), "rng": rngs,
                                "schedule": {"total": run.total, "drop_at": run.drop_at,
-                                            "accumulate": run.optim.accumulate}, **run.state})
+                                            "accumulate": run.optim.accumulate},
+                               "provenance": run.provenance, **run.state})
 
 
 def save_weights(run: Run, path: Path, score: float | None = None) -> None:
     """Write what prediction needs (``best.pt``): the depth net's weights and the config (rank 0 only).
 
     The checkpoint holds ``kbr_format``, ``kind`` (``weights``), the config, ``model`` (``depth`` only), the
-    ``step`` and 1-based ``epoch`` it was taken at and its ``score``; ``train.export.load_depth_net`` and
+    ``step`` and 1-based ``epoch`` it was taken at, its ``score`` and the run's ``provenance`` (the data and the
+    sessions so far); ``train.export.load_depth_net`` and
     ``kbr eval predict`` read it like a ``last.pt``. Any rank may call it; no collective is involved.
     """
     if dist_env()[0] == 0:
         save_checkpoint(path, {"kbr_format": CKPT_FORMAT, "kind": "weights", "config": run.cfg.to_dict(),
                                "model": {"depth": run.model.depth.state_dict()}, "step": run.state["step"],
-                               "epoch": current_epoch(run.state), "score": score})
+                               "epoch": current_epoch(run.state), "score": score, "provenance": run.provenance})

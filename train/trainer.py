@@ -5,11 +5,14 @@
 the end) and ``best.pt`` (the depth net's weights and the config only, what prediction needs: at the lowest
 validation loss, or the lowest epoch train loss when no dataset has val frames). Calling ``fit`` again on the
 same ``out`` resumes from ``last.pt``: model, optimizer, scheduler, scaler, RNG states, epoch, step and the
-position inside the epoch.
+position inside the epoch; on the run's data only (``train.provenance``: what made the run, in ``config.yaml``
+and both checkpoints).
 
 The learning-rate schedule comes from the config alone (``optim.epochs`` or ``optim.total_steps``);
 ``train.max_steps`` (``--max-steps``) only stops a run early, so a run stopped and resumed is the run that was
-never stopped. Resuming refuses a config that would change the schedule. Epochs are counted 1-based
+never stopped. Validation points are the schedule's too: each epoch's end and the schedule's end; a stop anywhere
+else writes ``last.pt`` only, so a run trained in chunks keeps the ``best.pt`` of the straight run. Resuming
+refuses a config that would change the schedule. Epochs are counted 1-based
 everywhere (``log.jsonl``, the progress bar, the summary): epoch ``e`` holds steps
 ``(e - 1) * steps_per_epoch + 1 .. e * steps_per_epoch``.
 
@@ -50,6 +53,7 @@ from kbr.train.models.encoders import check_encoders
 from kbr.train.models.factory import format_param_counts, param_counts
 from kbr.train.monitor import CollapseMonitor
 from kbr.train.objective import KBRModel
+from kbr.train.provenance import data_records, session_record
 from kbr.train.runlog import RunLog
 from kbr.train.schedule import describe_schedule
 from kbr.train.start import apply_start, collapse_hint, plan_start
@@ -115,31 +119,30 @@ def train_step(run: Run, batches: dict | Sequence[dict]) -> tuple[float, dict]:
     return float(all_reduce_mean(torch.stack(losses).mean().clone())), stats
 
 
-def end_epoch(run: Run, val_sets: list[SupportDataset], epoch_losses: list[float], epoch_done: bool,
-              log: RunLog, out: Path, monitor: CollapseMonitor | None = None) -> None:
-    """Score the epoch (or the run's end), move to the next epoch when it is done, checkpoint.
+def end_epoch(run: Run, val_sets: list[SupportDataset], epoch_done: bool, log: RunLog, out: Path,
+              monitor: CollapseMonitor | None = None) -> None:
+    """Score the epoch (or the schedule's end), move to the next epoch when it is done, checkpoint.
 
-    The score is the validation loss (rank 0), or the mean train loss of the epoch without val frames. It is
-    logged with the epoch's 1-based number; ``out/last.pt`` is written, and ``out/best.pt`` (weights only)
-    too when the score is the best so far. With a ``monitor`` and val sets, the record also holds
-    ``val_disp_spread`` (the smallest ``train.monitor.validation_spread`` over the val sets' first batches) and
-    a collapsed depth net is warned about.
+    The score is the validation loss (rank 0), or the mean train loss of the epoch (``run.state["epoch_losses"]``)
+    without val frames. It is logged with the epoch's 1-based number and printed; ``out/last.pt`` is written, and
+    ``out/best.pt`` (weights only) too when the score is the best so far. With a ``monitor`` and val sets, the record
+    also holds ``val_disp_spread`` (the smallest ``train.monitor.validation_spread`` over the val sets' first
+    batches) and a collapsed depth net is warned about.
 
     Args:
         run: the run.
         val_sets: rank 0's validation sets (empty elsewhere).
-        epoch_losses: this epoch's finite step losses.
-        epoch_done: the epoch's batches are all done (else the run ends mid-epoch).
+        epoch_done: the epoch's batches are all done (else the schedule ends mid-epoch).
         log: the run's log.
         out: the run directory.
-        monitor: the run's collapse monitor (issue 16), or None.
+        monitor: the run's collapse monitor, or None.
     """
     is_main = dist_env()[0] == 0
     spreads: dict[str, float] | None = {} if monitor is not None else None
     per = validate_datasets(run.model, val_sets, run.data, run.device, spreads) if is_main and val_sets else {}
     score = float(np.mean(list(per.values()))) if per else None  # each val set weighs the same
-    if score is None and epoch_losses:
-        score = float(np.mean(epoch_losses))
+    if score is None and run.state["epoch_losses"]:
+        score = float(np.mean(run.state["epoch_losses"]))
     spread = min(spreads.values()) if spreads else None
     if score is not None:
         log.write({"step": run.state["step"], "epoch": current_epoch(run.state), "val_loss": score,
@@ -147,12 +150,17 @@ def end_epoch(run: Run, val_sets: list[SupportDataset], epoch_losses: list[float
                    **({"val_disp_spread": spread} if spread is not None else {})})
     if monitor is not None:
         log.warn(monitor.validation(run.state["step"], spread), current_epoch(run.state))
+    epoch = current_epoch(run.state)
     if epoch_done:
         run.state["epoch"] += 1
         run.state["batch_in_epoch"] = 0
+        run.state["epoch_losses"] = []
     better = broadcast_object(is_main and score is not None and score < run.state["best"])
     if better:
-        run.state["best"] = score
+        run.state["best"], run.state["best_step"] = score, run.state["step"]
+    if score is not None:
+        log.validation(run.state["step"], epoch, score, per, out / "best.pt" if better else None, run.state["best"],
+                       run.state["best_step"])
     save_run(run, out / "last.pt")
     if better:
         save_weights(run, out / "best.pt", run.state["best"])
@@ -162,7 +170,7 @@ def end_epoch(run: Run, val_sets: list[SupportDataset], epoch_losses: list[float
 def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = "auto", max_steps: int | None = None,
         resume: bool = True, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
         init: str | Path | None = None, model_cls: type[KBRModel] = KBRModel,
-        init_nets: tuple[str, ...] = ("depth", "pose")) -> dict:
+        init_nets: tuple[str, ...] = ("depth", "pose"), config_name: str | None = None) -> dict:
     """Train from a resolved config.
 
     Args:
@@ -181,17 +189,20 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
             that resumes from ``out/last.pt`` ignores it.
         model_cls: the objective's module: ``KBRModel``, or a subclass that overrides ``KBRModel.nets``.
         init_nets: the nets ``init`` fills (``depth``, ``pose``); the others start from their configured weights.
+        config_name: the config as the user named it (``--config``), recorded in ``config.yaml``
+            (``resolved.sessions``).
 
     Returns:
         Summary: steps, epoch (1-based, of the last step) and epochs (of the schedule), skipped steps, last and
-        best losses, seconds, ``already_finished`` (the resumed run had nothing left to do: no step was taken),
-        ``total_steps`` (the schedule's) and ``interrupted`` (the signal that stopped the run after saving
-        ``last.pt``, or None).
+        best losses (``best`` is inf before the first validation), ``best_step`` (None before it),
+        ``next_validation`` (the step of the next validation point, None at the schedule's end), seconds,
+        ``already_finished`` (the resumed run had nothing left to do: no step was taken), ``total_steps`` (the
+        schedule's) and ``interrupted`` (the signal that stopped the run after saving ``last.pt``, or None).
 
     Raises:
         ConfigError: an unknown timm encoder (checked before anything is built), an epoch without a batch, a
-            resume that would change the schedule, or an ``init`` checkpoint that is unreadable, unsafe or of
-            another architecture.
+            resume on other data or one that would change the schedule, or an ``init`` checkpoint that is
+            unreadable, unsafe or of another architecture.
         DataError: a dataset that cannot be trained on.
     """
     rank, world, _ = dist_env()
@@ -228,31 +239,41 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
 
     run = build_run(start.cfg, dev, total, drop_at, model_cls)  # nets a checkpoint fills: pretrained=False
     run.cfg = cfg
+    run.provenance = {"data": data_records(data), "sessions": []}  # a resume checks it and restores the sessions
     if is_main:  # the size of each net and its parts (train/models.py: param_counts)
         print(format_param_counts(param_counts(run.model.depth, run.model.pose)), flush=True)
     if resumed:
         resume_run(run, last)
     else:
         apply_start(start, run.model, init, verbose=is_main)
+    def next_validation() -> int | None:  # validation points: each epoch's end and the schedule's end
+        step = run.state["step"]
+        return None if step >= total else min(total, (step // steps_per_epoch + 1) * steps_per_epoch)
+
     summary = {"steps": run.state["step"], "epoch": current_epoch(run.state), "epochs": epochs,
-               "skipped": run.state["skipped"], "loss": float("nan"), "best": run.state["best"], "resumed": resumed,
+               "skipped": run.state["skipped"], "loss": float("nan"), "best": run.state["best"],
+               "best_step": run.state["best_step"], "next_validation": next_validation(), "resumed": resumed,
                "seconds": 0.0, "samples_per_s": 0.0, "world_size": world, "total_steps": total,
                "already_finished": resumed and run.state["step"] >= stop, "interrupted": None}
     if summary["already_finished"]:  # nothing to do: leave config.yaml, log.jsonl and the checkpoints alone
         return summary
+    run.provenance["sessions"].append(session_record(config_name, dev, world, run.state["step"], stop))
     run.ddp = wrap_ddp(run.model, dev)
     if is_main:
+        if resumed:
+            print(f"resumed from {last} at step {run.state['step']} (epoch {current_epoch(run.state)}/{epochs})",
+                  flush=True)
         out.mkdir(parents=True, exist_ok=True)
         save_config({**cfg.to_dict(), "resolved": {
-                                         "data": [str(p) for p in data], "device": str(dev), "world_size": world,
+                                         "data": run.provenance["data"], "device": str(dev), "world_size": world,
                                          "total_steps": total, "drop_at": drop_at, "stop_at": stop,
                                          "steps_per_epoch": steps_per_epoch, "batches_per_epoch": batches_per_epoch,
-                                         "accumulate": accumulate, "epochs": epochs,
-                                         "weights": start.weights}}, out / "config.yaml")
+                                         "accumulate": accumulate, "epochs": epochs, "weights": start.weights,
+                                         "sessions": run.provenance["sessions"]}}, out / "config.yaml")
     log = RunLog(out / "log.jsonl" if is_main else None, stop, run.state["step"], progress and is_main, epochs,
                  tb=out / "tb" if is_main and tc.tensorboard else None)
     t0 = time.perf_counter()
-    epoch_losses, last_loss, rate = [], float("nan"), 0.0
+    last_loss, rate = float("nan"), 0.0
     # a collapsed depth net still lowers the loss: say so in the log and summary
     monitor = CollapseMonitor(hint=collapse_hint(start.weights))
     if is_main:
@@ -280,7 +301,7 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
                 last_loss, stats = train_step(run, micro)
                 capture, run.model.capture = run.model.capture, None
                 if math.isfinite(last_loss):
-                    epoch_losses.append(last_loss)
+                    run.state["epoch_losses"].append(last_loss)
                 now = time.perf_counter()
                 rate = sum(b["imgs"].shape[0] for b in micro) * world / max(now - tick, 1e-9)
                 rec = {"step": run.state["step"], "epoch": current_epoch(run.state), "loss": last_loss, **stats,
@@ -302,12 +323,13 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
                 save_run(run, last)
                 break
             epoch_done = run.state["batch_in_epoch"] >= batches_per_epoch
-            if epoch_done or run.state["step"] >= stop:
-                end_epoch(run, val_sets, epoch_losses, epoch_done, log, out, monitor)
-                if epoch_done:
-                    epoch_losses = []
+            if epoch_done or run.state["step"] >= total:  # a validation point of the schedule
+                end_epoch(run, val_sets, epoch_done, log, out, monitor)
+            elif run.state["step"] >= stop and run.state["step"] % tc.ckpt_every:  # --max-steps: last.pt only
+                save_run(run, last)
     summary.update(steps=run.state["step"], epoch=current_epoch(run.state), skipped=run.state["skipped"],
-                   loss=last_loss, best=run.state["best"], seconds=time.perf_counter() - t0, samples_per_s=rate,
+                   loss=last_loss, best=run.state["best"], best_step=run.state["best_step"],
+                   next_validation=next_validation(), seconds=time.perf_counter() - t0, samples_per_s=rate,
                    warnings=monitor.summary(), interrupted=(run.interrupted or "signal") if run.stop else None)
     barrier()
     return summary
