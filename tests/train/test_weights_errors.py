@@ -77,7 +77,8 @@ def test_a_bad_pretrained_file_is_one_line(tmp_path, data, case):
         bad, what = tmp_path / "random.pth", "not a torch weights file: neither a torch.save zip nor a pickle"
     else:  # resnet18's weights for tiny's resnet10t: the first key that differs, and the counts
         bad = resnet(tmp_path / "resnet18.safetensors", "resnet18")
-        what = "does not fit the encoder resnet10t: first mismatched key conv1.weight (missing from the file); "
+        what = ("does not fit the encoder resnet10t: first mismatched key conv1.0.weight (missing from the file); "
+                "23 missing, 64 unexpected, 3 of another shape")
     key = "model.pose.pretrained" if case.startswith("pose") else "model.depth.pretrained"
     code, lines = fit_cli(data, tmp_path / "r", "--set", f"{key}={bad}")
     msg = one_line(code, lines, tmp_path / "r", f"error: {key}={bad}: ")
