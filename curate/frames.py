@@ -120,6 +120,12 @@ def verify(out_dir: Path, root: Path, done: dict | None = None) -> tuple[pa.Tabl
         return None, f"{PART} lacks the columns {', '.join(missing)}"
     if done is not None and part.num_rows != done.get("n_frames"):
         return None, f"{PART} lists {part.num_rows} images, {DONE} says {done.get('n_frames')}"
+    vid = out_dir.name  # a folder moved or swapped with another video's: its part file and paths name that one
+    if (other := next((v for v in part.column("video_id").to_pylist() if v != vid), None)) is not None:
+        return None, f"{PART} is the part file of {other!r}, not of {vid!r} (frame folders moved or swapped?)"
+    prefix = f"{Path(out_dir).relative_to(root).as_posix()}/" if Path(out_dir).is_relative_to(root) else ""
+    if (stray := next((r for r in part.column("path").to_pylist() if not (r or "").startswith(prefix)), None)):
+        return None, f"{PART} lists {stray}, outside frames/{vid}/ (frame folders moved or swapped?)"
     damaged = read_json(out_dir / DAMAGED)
     if isinstance(damaged, dict) and damaged.get("images"):
         bad = damaged["images"]

@@ -251,6 +251,26 @@ def read_config(root: Path, dataset: str) -> dict | None:
     return config if isinstance(config, dict) else None
 
 
+class IndexReadError(ValueError):
+    """An index table that is not a readable Parquet file, or lacks a column; the message is one line."""
+
+
+def read_index_table(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """The Parquet table at `path` (its `columns`), or :class:`IndexReadError` naming the file and what is wrong."""
+    path = Path(path)
+    try:
+        names = pq.read_schema(path).names
+        if missing := [c for c in (columns or ()) if c not in names]:
+            raise IndexReadError(f"{path}: no column {missing[0]!r}: rebuild the index (`kbr curate index`)")
+        return pq.read_table(path, columns=columns)
+    except (OSError, ValueError, pa.ArrowException) as e:
+        if isinstance(e, IndexReadError):
+            raise
+        why = (str(e).strip().splitlines() or [""])[0][:120]
+        raise IndexReadError(f"{path}: not a readable Parquet table ({type(e).__name__}: {why}): rebuild the index "
+                             "(`kbr curate index`)") from None
+
+
 def read_frames(root: Path, dataset: str) -> pa.Table:
     """The frames index of one curated dataset."""
     return pq.read_table(index_dir(root, dataset) / "frames.parquet")

@@ -27,9 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
-from kbr.curate.index import read_config
+from kbr.curate.index import IndexReadError, read_config, read_index_table
 from kbr.curate.manifest import SAFE_NAME
 from kbr.curate.sampling import exact
 from kbr.curate.util import atomic_write_bytes, atomic_write_json, fsync_dir, tmp_name
@@ -98,13 +97,13 @@ def load_dataset(data_dir: str | Path) -> Dataset:
                           "curated dataset, or run `kbr curate index` first"])
     config = read_config(index.parent.parent, index.parent.name) or {}
     kind, fps = _kind(index, config), exact(config.get("fps", "10"))
-    frames = pq.read_table(index / "frames.parquet", columns=["video_id", "segment", "frame", "split"])
+    frames = read_index_table(index / "frames.parquet", columns=["video_id", "segment", "frame", "split"])
     starts = {}
     if kind == "cribstv" and (index / "scenes.parquet").is_file():
-        for s in pq.read_table(index / "scenes.parquet", columns=["video_id", "scene", "start_s"]).to_pylist():
+        for s in read_index_table(index / "scenes.parquet", columns=["video_id", "scene", "start_s"]).to_pylist():
             starts[(s["video_id"], s["scene"])] = math.ceil(exact(s["start_s"]) * fps)
     videos = []
-    for row in pq.read_table(index / "videos.parquet").to_pylist():
+    for row in read_index_table(index / "videos.parquet").to_pylist():
         v = Video(row["video_id"], row["seq"], (row["category"] or "").lower(), row["status"], row["error"])
         if row["duration_s"] is not None and kind == "slowtv":
             v.trimmed_s = round(max(0.0, row["duration_s"] - (row["trim_start_s"] or 0) - (row["trim_end_s"] or 0)), 3)
@@ -388,8 +387,8 @@ def main(command: str, *args) -> int:
                 write_report(report, out)
             lines = report_lines(report) + ([f"report: {out}"] if out is not None else [])
             code = 0 if report_ok(report) else 1
-    except SplitError as e:
-        for line in e.problems:
+    except (SplitError, IndexReadError) as e:  # (a table that is not Parquet: one line, no traceback)
+        for line in getattr(e, "problems", [str(e)]):
             print(f"error: {line}", file=sys.stderr)
         return 2
     for line in lines:
