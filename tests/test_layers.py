@@ -5,6 +5,7 @@ The rule (docs/architecture.md):
 - ``kbr.curate`` imports nothing of ours;
 - ``kbr.train`` imports only ``kbr.curate.index`` of ours;
 - ``kbr.eval`` imports ``kbr.train`` and ``kbr.curate.index``;
+- any of them may import the top-level ``kbr`` itself (its ``__version__``, for the records), which imports nothing;
 - a CLI module (``<pkg>.cli``, ``<pkg>.__main__``, ``kbr.cli``) imports libraries, never the reverse;
 - nothing of ours (the packages, ``tests/``, ``bench/``) imports a top-level ``curate``, ``train`` or ``eval``: the
   folders install as ``kbr.curate``, ``kbr.train`` and ``kbr.eval`` (pyproject.toml), and a bare ``import train``
@@ -112,6 +113,8 @@ def _allowed(src: str, dst: str) -> bool:
     pkg = package_of(src)
     if is_cli(dst):  # only a package's own entry points may import its CLI
         return is_cli(src) and package_of(dst) == pkg
+    if dst == "kbr":  # the top-level package alone (its __version__), never kbr.cli through it
+        return True
     return any(dst == a or dst.startswith(a + ".") for a in ALLOWED[pkg])
 
 
@@ -226,10 +229,16 @@ def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
     ({"eval/score.py": "from train.export import load_depth_net\n", "train/export.py": ""},
      "eval/score.py:1: imports top-level train.export (installed as kbr.train.export)"),
     ({"tests/test_x.py": "import curate.index as index\n"}, "tests/test_x.py:1: imports top-level curate.index"),
+    ({"train/provenance.py": "from kbr import cli\n", "kbr/cli.py": ""}, "kbr.train.provenance imports kbr.cli"),
 ])
 def test_the_checker_catches_a_wrong_way_import(tmp_path, files, expected):
     bad = violations(_tree(tmp_path, files))
     assert any(expected in line for line in bad), bad
+
+
+def test_the_top_level_package_itself_may_be_imported(tmp_path):
+    """``import kbr`` (the version, for a run's record) is no wrong-way import; ``kbr.cli`` through it is."""
+    assert violations(_tree(tmp_path, {"train/provenance.py": "def f():\n    import kbr\n"})) == []
 
 
 def test_the_checker_catches_a_lazy_cycle(tmp_path):
