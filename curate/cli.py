@@ -19,7 +19,7 @@ from typing import Annotated
 
 import typer
 
-from kbr.curate.config import bounds
+from kbr.curate.config import ROpt, bounds  # ROpt: an option whose range error is one line, not typer's box
 from kbr.curate.download.fetch import FORMAT, DownloadOptions, parse_extractor_args
 from kbr.curate.download.limiter import Limits
 from kbr.curate.executor import RayOptions, parse_resources
@@ -31,6 +31,7 @@ app = typer.Typer(help="Rebuild SlowTV/CribsTV-style datasets from URL manifests
 app.add_typer(import_app, name="import")  # curate/import_cli.py: KITTI raw, Mannequin Challenge
 
 Opt = typer.Option
+
 BASE = {
     "root": (Annotated[str, Opt("--root", help="data root")], "data"),  # text: '' must not pass as '.'
     "jobs": (Annotated[int, Opt("--jobs", "-j", **bounds("--jobs"),
@@ -45,7 +46,7 @@ EXEC = {
                                     "or ray (one task per video; needs pip install 'kbr\\[ray]')")], "local"),
     "ray_address": (Annotated[str | None, Opt("--ray-address", help="Ray: connect to this cluster (e.g. auto, "
                                               "ray://head:10001); default: start a local instance")], None),
-    "ray_cpus": (Annotated[int | None, Opt("--ray-cpus", min=1, help="Ray: CPUs of the local instance "
+    "ray_cpus": (Annotated[int | None, ROpt("--ray-cpus", lo=1, help="Ray: CPUs of the local instance "
                                            "(default: all)")], None),
     "worker_retries": (Annotated[int, Opt("--worker-retries", **bounds("--worker-retries"),
                                           help="re-runs of a video whose worker process died (killed, out of "
@@ -61,7 +62,7 @@ FRAMES = {
                                                  "(default: --trim-s)")], None),
     "trim_end_s": (Annotated[float | None, Opt("--trim-end-s", help="SlowTV: trim at the end, s "
                                                "(default: --trim-s)")], None),
-    "fps": (Annotated[float, Opt("--fps", min=0.001, help="sampling grid rate")], 10.0),
+    "fps": (Annotated[float, ROpt("--fps", lo=0.001, help="sampling grid rate")], 10.0),
     "keep": (Annotated[int, Opt("--keep", **bounds("--keep"), help="SlowTV: consecutive grid frames kept ...")], 100),
     "every": (Annotated[int, Opt("--every", **bounds("--every"), help="... out of every this many")], 250),
     "image_format": (Annotated[str, Opt("--image-format", help="jpg or png")], "jpg"),
@@ -109,27 +110,27 @@ FORCE = {
 }
 DOWNLOAD = {
     "fmt": (Annotated[str, Opt("--format", help="yt-dlp format selector")], FORMAT),
-    "retries": (Annotated[int, Opt("--retries", min=0, help="extra attempts for transient failures")], 2),
-    "backoff_s": (Annotated[float, Opt("--backoff-s", min=0, help="first backoff, doubled per attempt")], 10.0),
-    "long_backoff_s": (Annotated[float, Opt("--long-backoff-s", min=0, help="first backoff after a rate limit "
+    "retries": (Annotated[int, ROpt("--retries", lo=0, help="extra attempts for transient failures")], 2),
+    "backoff_s": (Annotated[float, ROpt("--backoff-s", lo=0, help="first backoff, doubled per attempt")], 10.0),
+    "long_backoff_s": (Annotated[float, ROpt("--long-backoff-s", lo=0, help="first backoff after a rate limit "
                                             "or bot check")], 600.0),
     "retry_failed": (Annotated[bool, Opt("--retry-failed", help="also retry permanent failures")], False),
-    "sleep_interval": (Annotated[float | None, Opt("--sleep-interval", min=0, help="yt-dlp: sleep before each "
+    "sleep_interval": (Annotated[float | None, ROpt("--sleep-interval", lo=0, help="yt-dlp: sleep before each "
                                                    "download")], None),
-    "max_sleep_interval": (Annotated[float | None, Opt("--max-sleep-interval", min=0)], None),
+    "max_sleep_interval": (Annotated[float | None, ROpt("--max-sleep-interval", lo=0)], None),
     "limit_rate": (Annotated[str | None, Opt("--limit-rate", help="yt-dlp: max bytes/s, e.g. 4M")], None),
-    "socket_timeout": (Annotated[float, Opt("--socket-timeout", min=1)], 30.0),
+    "socket_timeout": (Annotated[float, ROpt("--socket-timeout", lo=1)], 30.0),
     "cookies": (Annotated[str | None, Opt("--cookies", help="yt-dlp: Netscape cookies file")], None),
     "cookies_from_browser": (Annotated[str | None, Opt("--cookies-from-browser", help="yt-dlp: BROWSER[:PROFILE]")],
                              None),
     "proxy": (Annotated[str | None, Opt("--proxy", help="yt-dlp: proxy URL")], None),
     "extractor_args": (Annotated[list[str] | None, Opt("--extractor-args", help="yt-dlp: KEY:ARG=VAL;ARG=VAL")],
                        None),
-    "videos_per_hour": (Annotated[float, Opt("--videos-per-hour", min=0, help="download starts per hour across "
+    "videos_per_hour": (Annotated[float, ROpt("--videos-per-hour", lo=0, help="download starts per hour across "
                                              "all workers (0: unlimited)")], 0.0),
-    "download_burst": (Annotated[int, Opt("--download-burst", min=1, help="starts allowed at once after an idle "
+    "download_burst": (Annotated[int, ROpt("--download-burst", lo=1, help="starts allowed at once after an idle "
                                           "spell")], 1),
-    "max_downloads": (Annotated[int, Opt("--max-concurrent-downloads", min=0, help="downloads at once across all "
+    "max_downloads": (Annotated[int, ROpt("--max-concurrent-downloads", lo=0, help="downloads at once across all "
                                          "workers (0: unlimited)")], 4),
 }
 
@@ -360,7 +361,7 @@ def index(manifest: Path, opts: dict) -> None:
 @app.command()
 def verify(data: Annotated[Path, typer.Argument(help="ROOT/<dataset>: a curated dataset")],
            repair: Annotated[bool, Opt("--repair", help="re-extract damaged videos whose source is good")] = False,
-           jobs: Annotated[int, Opt("--jobs", "-j", min=1, help="threads decoding images")] = 2) -> None:
+           jobs: Annotated[int, ROpt("--jobs", "-j", help="threads decoding images")] = 2) -> None:
     """Decode every stored image; mark the videos whose images fail (exit 1; --repair re-extracts them)."""
     from kbr.curate.verify import run
 

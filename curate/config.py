@@ -70,10 +70,34 @@ _RANGES = (
 )
 
 
-def bounds(option: str) -> dict:
-    """Typer's ``min``/``max`` of a CLI option from `_RANGES`, so the CLI and `CurateConfig.check` share one table."""
-    lo, hi = next((lo, hi) for opt, _, lo, hi in _RANGES if opt == option)
-    return {k: v for k, v in (("min", lo), ("max", hi)) if v is not None}
+def bounds(option: str, lo=None, hi=None) -> dict:
+    """A typer ``callback`` checking a CLI option's range, one line when out of it (exit 2; typer's min/max: a box).
+
+    The range is `_RANGES`' (so the CLI and `CurateConfig.check` share one table), else `lo`/`hi`.
+    """
+    lo, hi = next(((a, b) for opt, _, a, b in _RANGES if opt == option), (lo, hi))
+
+    def check(value):
+        try:
+            _check_range(option, value, lo, hi)
+        except ConfigError as e:
+            import typer
+
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        return value
+
+    return {"callback": check}
+
+
+def option(*decls: str, lo=None, hi=None, **kw):
+    """``typer.Option(*decls, **kw)`` whose range (`bounds`: `_RANGES`, else `lo`/`hi`) is checked in one line."""
+    import typer
+
+    return typer.Option(*decls, **bounds(decls[0], lo, hi), **kw)
+
+
+ROpt = option  # (the CLI's short name)
 
 
 def _check_range(option: str, value, lo, hi) -> None:

@@ -13,16 +13,18 @@ from typing import Annotated
 
 import typer
 
+from kbr.curate.config import bounds
+
 app = typer.Typer(help="Index image-folder datasets (KITTI raw, the Mannequin Challenge) for training, images in "
                   "place.", no_args_is_help=True, add_completion=False)
 Opt = typer.Option
 SRC = Annotated[Path, typer.Argument(help="the dataset as its archives unpack (see docs/datasets-train.md)")]
 SPLITS = Annotated[Path, Opt("--splits", help="folder of the authors' train_files.txt, val_files.txt, test_files.txt")]
 ROOT = Annotated[str, Opt("--root", help="data root: the index goes to ROOT/<dataset>/index/")]
-JOBS = Annotated[int, Opt("--jobs", "-j", min=1, help="processes that open (or transcode) the images")]
+JOBS = Annotated[int, Opt("--jobs", "-j", **bounds("--jobs"), help="processes that open (or transcode) the images")]
 TRANSCODE = Annotated[str | None, Opt("--transcode", help="jpg: keep a JPEG copy of every image under "
                                       "ROOT/<dataset>/frames/ and index that (see bench/loader_png.py)")]
-QUALITY = Annotated[int, Opt("--jpeg-quality", min=1, max=100, help="--transcode's JPEG quality")]
+QUALITY = Annotated[int, Opt("--jpeg-quality", **bounds("--jpeg-quality"), help="--transcode's JPEG quality")]
 WAIT = Annotated[bool, Opt("--wait", help="when another run holds ROOT/<dataset>, wait for it instead of exiting 2")]
 
 

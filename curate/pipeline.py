@@ -24,6 +24,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from kbr.curate.assemble import assemble
 from kbr.curate.assemble import write as write_index
 from kbr.curate.config import CurateConfig
+from kbr.curate.curated import curated_options
 from kbr.curate.download.cookies import sweep_cookie_copies
 from kbr.curate.download.fetch import DownloadTask, fetch_video, invalidate
 from kbr.curate.download.limiter import Limits
@@ -289,6 +290,9 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
     work = [s for s in STAGES if s in stages and (s != "shots" or cfg.kind == "cribstv")]
     with run_lock(cfg.data_dir, wait=cfg.wait, on_wait=lambda msg: console.print(f"[yellow]{msg}", highlight=False)):
         recover_swaps(cfg.data_dir / "frames")  # swaps a killed run left half-way: finished or undone, never lost
+        if not cfg.force and (had := curated_options(cfg.data_dir).get("kind")) not in (None, cfg.kind):
+            raise OptionsChanged([f"--kind {cfg.kind}: {cfg.data_dir} was curated as {had}; a {cfg.kind} index would "
+                                  "drop its frames. Nothing was changed: rerun without --kind, or use another --root"])
         if "frames" in work and not cfg.force and (lines := changed_options(rows, cfg, work)):
             raise OptionsChanged(lines)
         for folder in (cfg.videos_dir, index_dir(cfg.root, cfg.dataset), cfg.data_dir / "report"):
@@ -310,14 +314,17 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
                 ex.close()
         tables = assemble(rows, cfg, disk)
         summary = stats(*tables[:2], float(cfg.fps), tables[2], repaired=repaired)
-        problem = None
+        problem, written = None, False
         try:
             write_index(cfg, *tables)  # both tables or neither
+            written = True
             write_report(summary, cfg.data_dir)  # still under the lock, like every other file of the dataset
         except OSError as e:  # a full disk: the previous index stays, the summary says so in one line
             why = os.strerror(e.errno) if e.errno else str(e)
             problem = (f"the index under {index_dir(cfg.root, cfg.dataset)} was not updated ({why}); "
-                       "the previous one is kept: free space and rerun")
+                       "the previous one is kept: free space and rerun") if not written else (
+                f"the index was updated, but {cfg.data_dir / 'report' / 'stats.json'} was not written ({why}): "
+                "free space and rerun")
         summary["index_error"] = problem  # (printed by the summary, counted by the exit status)
         if outcome is not None:
             outcome.update(repaired=repaired, stats=summary, index_error=problem)

@@ -55,6 +55,14 @@ def test_cli_options_take_their_bounds_from_the_config_table():
     for option, _, lo, hi in _RANGES:
         if not option.startswith("--"):
             continue
-        assert (params[option].min, params[option].max) == (lo, hi), option
+        cb = params[option].callback  # the range is checked there, in one line (not typer's min/max box)
+
+        def check(value, cb=cb, p=params[option]):  # (typer may wrap it as click's callback(ctx, param, value))
+            return cb(None, p, value) if cb.__code__.co_argcount == 3 else cb(value)
+        assert check(lo) == lo and (hi is None or check(hi) == hi), option
+        for outside in (lo - 1, None if hi is None else hi + 1):
+            if outside is not None:
+                with pytest.raises(typer.Exit):
+                    check(outside)
         checked += 1
     assert checked == 16
