@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -31,11 +32,26 @@ def _env() -> dict:
     return env
 
 
+def _source_copy(dest: Path) -> Path:
+    """What the wheel is built from: a copy of the checkout, so that setuptools' build/ and egg-info land in a
+    scratch folder (never in the checkout, where a stale build/lib would also leak removed modules into a wheel)."""
+    skip = {".git", ".venv", "build", "data", "demo", "runs", ".pytest_cache", ".ruff_cache"}
+    for item in REPO.iterdir():
+        if item.name in skip or item.name.endswith(".egg-info"):
+            continue
+        if item.is_dir():
+            shutil.copytree(item, dest / item.name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+        else:
+            shutil.copy2(item, dest / item.name)
+    return dest
+
+
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> list[str]:
     out = tmp_path_factory.mktemp("wheel")
+    src = _source_copy(tmp_path_factory.mktemp("src"))
     res = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                          str(out), str(REPO)], capture_output=True, text=True, timeout=300)
+                          str(out), str(src)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     (whl,) = out.glob("kbr-*.whl")
     return zipfile.ZipFile(whl).namelist()
@@ -79,7 +95,7 @@ def user_folder(tmp_path_factory) -> Path:
     for name in ("train", "eval", "curate"):
         (home / f"{name}.py").write_text(SHADOW.format(name=name))
     data = make_dataset(home / "data", "corridor")
-    fit(tiny_cfg(), [data], home / "runs" / "tiny", device="cpu", max_steps=2, progress=False)
+    fit(tiny_cfg(), [data], home / "runs" / "tiny", device="cpu", max_steps=4, progress=False)  # 1 epoch: best.pt
     images, depth, K = render_scene(3, (48, 64), seed=5)
     (home / "my_images").mkdir()
     paths = []

@@ -1,3 +1,0 @@
-from kbr.curate.cli import app
-
-app(prog_name="python -m kbr.curate")

@@ -1,3 +1,0 @@
-from kbr.eval.cli import app
-
-app()

@@ -1,4 +1,0 @@
-# Ablation: no aspect-ratio augmentation.
-base: kbr
-aug:
-  araug: 0.0
