@@ -191,7 +191,7 @@ def test_init_says_which_nets_start_fresh(tmp_path, mini, capsys):
             in capsys.readouterr().out)
     # the authors' conv heads do not fit tiny's linear ones: the pose net starts fresh, and says why
     authors_ckpt(tmp_path / "kbr.ckpt")
-    fit(tiny_cfg(**STILL), [mini], tmp_path / "b", device="cpu", max_steps=1, progress=False,
+    fit(tiny_cfg(**STILL), [mini], tmp_path / "b", device="cpu", max_steps=4, progress=False,  # an epoch: best.pt
         init=tmp_path / "kbr.ckpt")
     assert (f"pose net (the checkpoint's is {ENC} with conv heads, the config's {ENC} with linear heads"
             in capsys.readouterr().out)
