@@ -2,7 +2,9 @@
 
 Exit status: 0 when every image opened, 1 when some did not (their videos' rows say ``corrupt``; the other frames
 are indexed), 2 on bad input before anything is written (a wrong SRC or --splits, a bad split line, a missing
-calibration or listed image, a video with one frame, another run holding ROOT/<dataset>), one line each.
+calibration or listed image, a KITTI camera folder with one frame, another run holding ROOT/<dataset>), one line
+each. What the Mannequin import skips (a clip holding one image) or imports otherwise (a clip id under two modes is
+two clips) is a ``note:`` line of the summary.
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ def _run(kind: str, src: Path, splits: Path, root: str, dataset: str, jobs: int,
         typer.echo(f"note: {s['twice']} split lines name a frame again (test > val > train decides its split)")
     if s.get("no_K"):
         typer.echo(f"note: {s['no_K']} images are not in their clip's calibration.txt: indexed without K")
+    for note in s.get("notes", ()):  # what was imported otherwise than as listed, or skipped, and why
+        typer.echo(f"note: {note}")
     if s["bad"]:
         typer.echo(f"{s['bad']} unreadable images left out ({s['corrupt']} videos marked corrupt), first: "
                    f"{s['first_bad']}", err=True)

@@ -11,7 +11,12 @@ Layout (``SRC``; jspenmar/slowtv_monodepth ``src/devkits/mannequin.py``)::
 
 Split files (``--splits``; ``api/data/splits/MannequinChallenge/splits/``): ``train_files.txt`` (required),
 ``val_files.txt``, ``test_files.txt``, lines ``<seq> <frame>``; a split's clips are read from ``SRC/<mode>/``.
-One video per listed clip, holding every image of its folder (unlisted ones are ``gap``: supports only).
+One video per listed clip and mode, holding every image of its folder (unlisted ones are ``gap``: supports only).
+
+The published split is imported as it ships. A mode is a folder, so a clip id listed under two modes is two clips
+(the authors' train and test files both list ``5a8068772287daea``): the first mode's keeps the id, another's is
+``<seq>_<mode>``. A clip folder holding one image can never be a target (a target needs a neighbour each side; the
+authors' loader draws another item), so it is skipped. Both are reported in the summary, and nothing stops.
 """
 
 from __future__ import annotations
@@ -25,7 +30,6 @@ from kbr.curate.imports.common import (
     ImportInputError,
     Video,
     assign,
-    check_run,
     folder,
     frame_number,
     index_images,
@@ -81,49 +85,75 @@ def read_calibration(path: Path) -> dict[int, tuple[tuple[float, float, float, f
     return out
 
 
-def collect(src: Path, splits: Path) -> tuple[list[Video], list[Frame], int, int]:
-    """The clips of `src` that the split files name: videos, frames, lines naming a frame twice, frames without K.
+def collect(src: Path, splits: Path) -> tuple[list[Video], list[Frame], int, int, list[str]]:
+    """The clips the split files name: videos, frames, lines naming a frame twice, frames without K, notes.
+
+    The notes (one line each) say what was imported otherwise than listed, or skipped: a clip id listed under
+    two modes (two clips) and the clips skipped for holding a single image, with the split lines that named them.
 
     Raises:
-        ImportInputError: a wrong ``SRC`` or ``--splits``, a bad split line, a clip folder, calibration or listed
-            image that is missing, a clip listed under two modes, or a clip with fewer than two images.
+        ImportInputError: a wrong ``SRC`` or ``--splits``, a bad split line, or a clip folder, calibration or listed
+            image that is missing.
     """
     src = folder(src, "SRC")
     listed: dict[tuple, tuple[str, str]] = {}
-    mode_of: dict[str, tuple[str, str]] = {}
+    first_line: dict[tuple[str, str], str] = {}  # (mode, seq): the first split line naming it
     twice = 0
     for split, rows in read_splits(splits, 2).items():
         for path, i, (seq, frame) in rows:
             where = f"{path}:{i}"
             if "/" in seq or seq in (".", ".."):
                 raise ImportInputError(f"{where}: {seq!r}: a clip name expected")
-            if mode_of.setdefault(seq, (split, where))[0] != split:
-                raise ImportInputError(f"{where}: clip {seq} is also listed as {mode_of[seq][0]} "
-                                       f"({mode_of[seq][1]}): a clip lives under one mode folder")
-            key = (seq, frame_number(frame, where))
+            first_line.setdefault((split, seq), where)
+            key = (split, seq, frame_number(frame, where))
             twice += key in listed
             assign(listed, key, split, where)
-    by_seq: dict[str, dict[int, tuple[str, str]]] = {}
-    for (seq, n), value in listed.items():
-        by_seq.setdefault(seq, {})[n] = value
-    videos, frames, no_K = [], [], 0
-    for seq in sorted(by_seq):
-        mode, where = mode_of[seq]
-        clip = src / mode / seq
-        if not clip.is_dir():
-            raise ImportInputError(f"{clip}: no such folder ({where} names it)")
-        calib = read_calibration(clip / CALIB)
-        on_disk = {int(m.group(1)): p for p in clip.iterdir() if (m := IMAGE.fullmatch(p.name))}
-        check_run(len(on_disk), clip)
-        for n, (_, line) in sorted(by_seq[seq].items()):
-            if n not in on_disk:
-                raise ImportInputError(f"{line}: {clip / f'{n:05d}.jpg'}: no such image")
-        videos.append(Video(seq, f"{mode}/{seq}", clip, "mannequin", mode, None, "jpeg"))
-        for n, p in sorted(on_disk.items()):
-            K, K_hw = calib.get(n, (None, None))
-            no_K += K is None
-            frames.append(Frame(seq, n, p, by_seq[seq].get(n, ("gap", ""))[0], K, K_hw))
-    return videos, frames, twice, no_K
+    by_clip: dict[tuple[str, str], dict[int, tuple[str, str]]] = {}
+    for (mode, seq, n), value in listed.items():
+        by_clip.setdefault((mode, seq), {})[n] = value
+    modes_of: dict[str, list[str]] = {}
+    for mode, seq in sorted(by_clip, key=lambda c: (c[1], PRECEDENCE_MODES.index(c[0]))):
+        modes_of.setdefault(seq, []).append(mode)
+    videos, frames, no_K, notes, single = [], [], 0, [], []
+    for seq, modes in sorted(modes_of.items()):
+        if len(modes) > 1:
+            lines = ", ".join(Path(first_line[(m, seq)]).name for m in modes)
+            notes.append(f"clip {seq} is listed under {' and '.join(modes)} ({lines}): a mode is its own folder, so "
+                         f"it is {len(modes)} clips, " + ", ".join(f"{m}/{seq} as {_video_id(seq, m, modes)}"
+                                                                  for m in modes))
+        for mode in modes:
+            clip = src / mode / seq
+            where = first_line[(mode, seq)]
+            if not clip.is_dir():
+                raise ImportInputError(f"{clip}: no such folder ({where} names it)")
+            on_disk = {int(m.group(1)): p for p in clip.iterdir() if (m := IMAGE.fullmatch(p.name))}
+            for n, (_, line) in sorted(by_clip[(mode, seq)].items()):
+                if n not in on_disk:
+                    raise ImportInputError(f"{line}: {clip / f'{n:05d}.jpg'}: no such image")
+            if len(on_disk) < 2:  # never a target: the authors' loader draws another item
+                single.append((clip, len(by_clip[(mode, seq)]), where))
+                continue
+            calib = read_calibration(clip / CALIB)
+            vid = _video_id(seq, mode, modes)
+            videos.append(Video(vid, f"{mode}/{seq}", clip, "mannequin", mode, None, "jpeg"))
+            for n, p in sorted(on_disk.items()):
+                K, K_hw = calib.get(n, (None, None))
+                no_K += K is None
+                frames.append(Frame(vid, n, p, by_clip[(mode, seq)].get(n, ("gap", ""))[0], K, K_hw))
+    if single:
+        n_lines = sum(n for _, n, _ in single)
+        shown = ", ".join(f"{c.parent.name}/{c.name}" for c, _, _ in single[:3]) + (", ..." if len(single) > 3 else "")
+        notes.append(f"skipped {len(single)} clip{'s' if len(single) > 1 else ''} holding one image ({n_lines} split "
+                     f"line{'s' if n_lines > 1 else ''}; a target needs a neighbour on each side, the authors' loader "
+                     f"draws another item): {shown}")
+    return videos, frames, twice, no_K, notes
+
+
+PRECEDENCE_MODES = ("train", "val", "test")  # which mode of a clip id listed under several keeps the id
+
+
+def _video_id(seq: str, mode: str, modes: list[str]) -> str:
+    return seq if mode == modes[0] else f"{seq}_{mode}"
 
 
 def import_mannequin(src: Path, splits: Path, root: Path, dataset: str = "mannequin", **options) -> dict:
@@ -137,9 +167,14 @@ def import_mannequin(src: Path, splits: Path, root: Path, dataset: str = "manneq
         **options: :func:`curate.imports.common.index_images`'s ``jobs``, ``transcode``, ``jpeg_quality``, ``wait``.
 
     Returns:
-        :func:`~curate.imports.common.index_images`'s summary, with ``twice`` (split lines naming a frame again) and
-        ``no_K`` (images the calibration does not cover: indexed without K).
+        :func:`~curate.imports.common.index_images`'s summary, with ``twice`` (split lines naming a frame again),
+        ``no_K`` (images the calibration does not cover: indexed without K) and ``notes`` (what :func:`collect`
+        imported otherwise or skipped, and why; also in ``index/config.json``).
     """
-    videos, frames, twice, no_K = collect(Path(src), Path(splits))
-    settings = {"kind": "mannequin", "source": str(Path(src).resolve()), "splits": str(Path(splits).resolve())}
-    return {**index_images(root, dataset, videos, frames, settings, **options), "twice": twice, "no_K": no_K}
+    videos, frames, twice, no_K, notes = collect(Path(src), Path(splits))
+    if not videos:
+        raise ImportInputError(f"--splits {splits}: every listed clip was skipped ({notes[-1]}): nothing to import")
+    settings = {"kind": "mannequin", "source": str(Path(src).resolve()), "splits": str(Path(splits).resolve()),
+                "notes": notes}
+    return {**index_images(root, dataset, videos, frames, settings, **options), "twice": twice, "no_K": no_K,
+            "notes": notes}

@@ -209,9 +209,37 @@ def test_mannequin_bad_input(tmp_path):
     _one_error(run("mannequin", src, "--splits", splits, "--root", root), "val_files.txt:7",
                src / "val" / "c2" / "00009.jpg")
     with open(splits / "val_files.txt", "w") as f:
-        f.write("a0 00003\n")
-    _one_error(run("mannequin", src, "--splits", splits, "--root", root), "also listed as train")
+        f.write("a0 00003\n")  # a val line's clip is read from SRC/val/, which has no a0
+    _one_error(run("mannequin", src, "--splits", splits, "--root", root), src / "val" / "a0", "no such folder")
     assert not (root / "mannequin").exists()
+
+
+def test_mannequin_published_split_as_it_ships(tmp_path):
+    """A clip id under train and test (two folders, two clips) and clips of one image: imported, reported, no stop."""
+    src, splits = make_mannequin(tmp_path)
+    _images(src / "test" / "a0", [f"{j:05d}.jpg" for j in range(1, 5)], (40, 72), seed=20, fmt="JPEG")
+    _mc_calib(src / "test" / "a0" / "calibration.txt", list(range(1, 5)), (40, 72))
+    for seq in ("s1", "s2"):  # one image each, as 23 clips of the authors' train split
+        _images(src / "train" / seq, ["00003.jpg"], (40, 72), seed=21, fmt="JPEG")
+        _mc_calib(src / "train" / seq / "calibration.txt", [3], (40, 72))
+    with open(splits / "train_files.txt", "a") as f:
+        f.write("s1 00003\ns2 00003\n")
+    (splits / "test_files.txt").write_text("a0 00002\na0 00003\n")
+    root = tmp_path / "data"
+    r = run("mannequin", src, "--splits", splits, "--root", root)
+    assert r.exit_code == 0, r.output
+    assert ("note: clip a0 is listed under train and test (train_files.txt:1, test_files.txt:1): a mode is its own "
+            "folder, so it is 2 clips, train/a0 as a0, test/a0 as a0_test") in r.output
+    assert ("note: skipped 2 clips holding one image (2 split lines; a target needs a neighbour on each side, the "
+            "authors' loader draws another item): train/s1, train/s2") in r.output
+    videos, frames = tables(root, "mannequin")
+    assert {(v["video_id"], v["seq"]) for v in videos} == {("a0", "train/a0"), ("b1", "train/b1"), ("c2", "val/c2"),
+                                                          ("a0_test", "test/a0")}
+    by = {(f["video_id"], f["frame"]): f["split"] for f in frames}
+    assert by[("a0", 2)] == "train" and by[("a0_test", 2)] == "test" and by[("a0_test", 1)] == "gap"
+    assert not any(f["video_id"] in ("s1", "s2") for f in frames)
+    cfg = json.loads((root / "mannequin" / "index" / "config.json").read_text())
+    assert len(cfg["notes"]) == 2
 
 
 def test_corrupt_image_is_a_status(tmp_path):
