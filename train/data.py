@@ -147,8 +147,14 @@ class SupportDataset(torch.utils.data.Dataset):
         split: ``train`` or ``val`` targets (gap frames serve as supports only).
         aug: augmentation settings (``AugConfig.off()`` for validation).
         fixed_supp: always k = 1 (the fixed-support ablation).
-        require_K: fail unless every usable frame has intrinsics in the index.
+        require_K: fail unless every target has intrinsics (fixed K: the loss uses them).
         max_retries: draws of another item when a support is missing, before a guaranteed k = 1 fallback.
+        test_supports: a ``test`` frame (an imported benchmark frame) may be a support, never a target: the
+            authors' loaders read a target's neighbours from every frame of its drive or clip
+            (``src/datasets/kitti_raw_lmdb.py``); False: a test frame is neither, so no test image reaches the loss.
+        video_K: ``first``: every frame takes its video's first frame's K (the lowest frame number with K), scaled
+            to its stored size, as the authors keep one K per Mannequin clip (``api/data/lmdb/mannequin.py``
+            ``Ks[0]``); ``frame``: each frame its own, and a target without one is refused under ``require_K``.
         defer_photometric: samples carry ``aug_plan`` (the photometric draws) instead of ``aug``, and uint8
             ``imgs``; the trainer applies the plans per batch on its device (``train.augment.apply_batch``).
 
@@ -159,7 +165,7 @@ class SupportDataset(torch.utils.data.Dataset):
 
     def __init__(self, spec: DatasetSpec, split: str = "train", aug: AugConfig | None = None,
                  fixed_supp: bool = False, require_K: bool = False, max_retries: int = 10,
-                 defer_photometric: bool = False):
+                 defer_photometric: bool = False, test_supports: bool = True, video_K: str = "first"):
         self.spec, self.split = spec, split
         self.defer_photometric = defer_photometric
         self.aug = aug if aug is not None else AugConfig()
@@ -179,14 +185,21 @@ class SupportDataset(torch.utils.data.Dataset):
         self.key = key[order]
         self.cols = {c: v[order] for c, v in cols.items()}
         self.kmax = np.array([int(lookup(spec.k_max, spec.name, c)) for c in self.cols["category"]])
-        self.has_K = ~np.isnan(np.array([np.nan if v is None else v for v in self.cols["fx"]], dtype=np.float64))
+        for c in ("fx", "fy", "cx", "cy"):
+            self.cols[c] = np.array([np.nan if v is None else v for v in self.cols[c]], dtype=np.float64)
+        if video_K == "first":
+            self._first_K()
+        elif video_K != "frame":
+            raise ValueError(f"video_K must be first or frame, got {video_K!r}")
+        self.has_K = ~np.isnan(self.cols["fx"])
         hw, count = np.unique(np.stack([self.cols["height"], self.cols["width"]], 1).astype(np.int64), axis=0,
                               return_counts=True)
         self.src_hw = tuple(int(v) for v in hw[np.argmax(count)])  # the plans' source shape: the commonest size
         split_col = self.cols["split"].astype(str)
         forbidden = "val" if split == "train" else "train"
-        # supports never cross the train/val split; test frames (imported KITTI/Mannequin) are neither
-        self.usable = (split_col != forbidden) & (split_col != "test")
+        # supports never cross the train/val split; test frames (imported KITTI/Mannequin) are never targets, and
+        # supports only with test_supports (the authors')
+        self.usable = (split_col != forbidden) & (test_supports | (split_col != "test"))
         cand = np.flatnonzero(split_col == split)
         if len(split_col) == 0:
             raise DataError(f"no frames in {spec.path} (its index is empty): curate with more --keep or less "
@@ -199,10 +212,31 @@ class SupportDataset(torch.utils.data.Dataset):
             raise DataError(f"{index}: no {split} frame has both its ±1 support frames")
         if require_K and not self.has_K[self.targets].all():
             raise DataError(f"{index}: learned intrinsics are off but {int((~self.has_K[self.targets]).sum())} "
-                            f"{split} frames have no fx/fy/cx/cy")
+                            f"{split} frames have no fx/fy/cx/cy" + (" (data.video_K=first gives a frame its "
+                                                                     "video's first K)" if video_K == "frame" else ""))
 
     def __len__(self) -> int:
         return len(self.targets)
+
+    def _first_K(self) -> None:
+        """Give every frame its video's first frame's K (the lowest frame number with K), scaled to its size."""
+        c = self.cols
+        vids = np.unique(c["video_id"].astype(str), return_inverse=True)[1]
+        with_K = np.flatnonzero(~np.isnan(c["fx"]))
+        if len(with_K) == 0:
+            return
+        ordered = with_K[np.lexsort((c["frame"][with_K], vids[with_K]))]
+        firsts = ordered[np.unique(vids[ordered], return_index=True)[1]]
+        first_of = np.full(vids.max() + 1, -1)
+        first_of[vids[firsts]] = firsts
+        src = first_of[vids]
+        rows = np.flatnonzero(src >= 0)
+        src = src[rows]
+        sx = c["width"][rows].astype(np.float64) / c["width"][src]
+        sy = c["height"][rows].astype(np.float64) / c["height"][src]
+        fx, fy, cx, cy = (c[k][src].copy() for k in ("fx", "fy", "cx", "cy"))
+        c["fx"][rows], c["cx"][rows] = fx * sx, cx * sx
+        c["fy"][rows], c["cy"][rows] = fy * sy, cy * sy
 
     def neighbour(self, rows: np.ndarray, offset: int | np.ndarray) -> np.ndarray:
         """Row of ``frame + offset`` in the same video/segment for each row, or -1."""

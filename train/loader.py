@@ -149,12 +149,13 @@ def build_datasets(cfg: Config, data: Sequence[str | Path], split: str = "train"
     learn_K = cfg.model.pose.learn_K
     out = []
     for spec in dataset_specs(cfg, data):
+        rules = {"require_K": not learn_K, "test_supports": d.test_supports, "video_K": d.video_K}
         if split == "train":
-            out.append(SupportDataset(spec, "train", cfg.aug, fixed_supp=d.fixed_supp, require_K=not learn_K,
-                                      max_retries=d.max_retries, defer_photometric=defer_photometric))
+            out.append(SupportDataset(spec, "train", cfg.aug, fixed_supp=d.fixed_supp, max_retries=d.max_retries,
+                                      defer_photometric=defer_photometric, **rules))
         else:
             try:
-                out.append(SupportDataset(spec, split, AugConfig.off(), fixed_supp=True, require_K=not learn_K))
+                out.append(SupportDataset(spec, split, AugConfig.off(), fixed_supp=True, **rules))
             except DataError:
                 continue
     return out

@@ -178,6 +178,13 @@ class DataConfig(Section):
         jpeg_draft: decode JPEGs at a reduced DCT scale when the resize to the network input allows it.
         val_seed: seed of the validation sample (fixed across runs, so ``best.pt`` of two runs is picked on the
             same frames).
+        test_supports: a ``test`` frame of an imported benchmark (KITTI, the Mannequin Challenge) may be a support,
+            never a target, as in the authors' loaders, which read a target's neighbours from every frame of its
+            drive (``src/datasets/kitti_raw_lmdb.py``); false: a test frame is neither (no test image reaches the
+            loss, and train targets next to one are dropped).
+        video_K: which K each frame carries (the loss uses it when ``model.pose.learn_K`` is false): ``first``, its
+            video's first frame's (the lowest frame number with K), as the authors keep one K per Mannequin clip
+            (``api/data/lmdb/mannequin.py``); ``frame``, its own, and a target without one is refused.
     """
 
     size: HW
@@ -191,6 +198,8 @@ class DataConfig(Section):
     val_batches: PosInt = 50
     jpeg_draft: bool = True
     val_seed: NonNegInt = 0
+    test_supports: bool = True
+    video_K: Literal["first", "frame"] = "first"
 
     @field_validator("n_per_epoch", "k_max")
     @classmethod

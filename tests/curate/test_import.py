@@ -119,7 +119,7 @@ def test_kitti_layout(tmp_path):
 
     from kbr.train.data import DatasetSpec, SupportDataset
 
-    ds = SupportDataset(DatasetSpec(root / "kitti"), "train")
+    ds = SupportDataset(DatasetSpec(root / "kitti"), "train", test_supports=False)
     test_row = next(i for i in range(len(ds.key)) if ds.cols["split"][i] == "test")
     assert test_row not in set(ds.targets.tolist()) and not ds.usable[test_row]  # neither target nor support
     assert SupportDataset(DatasetSpec(root / "kitti"), "val", fixed_supp=True).targets.size == 8

@@ -1,4 +1,4 @@
-# Ablation: intrinsics from the index (no learned K); every frame needs fx, fy, cx, cy.
+# Ablation: intrinsics from the index (no learned K); each target needs its video's first frame's K (data.video_K).
 base: kbr
 model:
   pose: {learn_K: false}
