@@ -116,7 +116,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
 
     Raises:
         FileNotFoundError: a missing model or input.
-        ValueError: an input that is neither a folder nor a targets NPZ with images.
+        ValueError: an input that is neither a folder nor a targets NPZ with images, or a ``size`` other than the one
+            an exported model was traced at.
     """
     from kbr.eval.predict import load_model, predict, save_preds, write_viz
     from kbr.eval.sizes import default_sizes, export_record, trained_size
@@ -124,9 +125,13 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
     device = resolve_device(device)
     sources, names, targets = _inputs(input_)
     resample = "pil" if targets is not None else "torch"
-    exported = export_record(ckpt) if size is None and Path(ckpt).is_file() else None
+    exported = export_record(ckpt) if Path(ckpt).is_file() else None
     if exported is not None:  # a model of `kbr train export`: traced at one input size
-        sizes = [tuple(int(x) for x in exported["input_size"])] * len(sources)
+        traced = tuple(int(x) for x in exported["input_size"])
+        if size is not None and tuple(size) != traced:
+            raise ValueError(f"{ckpt}: an exported model takes {traced[0]}x{traced[1]} (its record), not --size "
+                             f"{size[0]}x{size[1]}: drop --size, or export again with --size {size[0]}x{size[1]}")
+        sizes = [traced] * len(sources)
     elif size is None:
         spec = targets.spec if targets is not None else None
         trained = trained_size(ckpt) if Path(ckpt).is_file() else None

@@ -84,7 +84,7 @@ def test_torchscript_runs_without_kbr_and_predicts_what_the_checkpoint_does(best
         np.testing.assert_allclose(a["pred"], b["pred"], rtol=0, atol=1e-5)
 
 
-def test_export_never_overwrites_a_file_without_force(best, tmp_path):
+def test_export_never_overwrites_a_file_without_force(best, mini, tmp_path):
     out = tmp_path / "model.pt"
     out.write_bytes(b"mine")
     msg = _one_error_line(_kbr("train", "export", best, "--out", out))
@@ -104,6 +104,10 @@ def test_export_never_overwrites_a_file_without_force(best, tmp_path):
     x = torch.rand(1, 3, 64, 96)
     with torch.no_grad():
         torch.testing.assert_close(m(x), load_depth_net(best)(x), rtol=0, atol=1e-5)
+    folder = mini / "frames" / "mini_v0" / "0000"  # predict refuses another size than the one traced
+    msg = _one_error_line(_kbr("eval", "predict", default, folder, "--size", "48x64", "--out", tmp_path / "p.npz"))
+    assert msg == (f"error: {default}: an exported model takes 64x96 (its record), not --size 48x64: drop --size, "
+                   "or export again with --size 48x64"), msg
 
 
 def test_export_of_something_else_is_one_line(best, tmp_path):
