@@ -2,20 +2,24 @@
 
 :class:`MixedBatchSampler` draws every epoch's keys ``(dataset, target, seed, batch_seed)`` from ``(seed, epoch)``,
 so a run resumed mid-epoch sees exactly the batches it would have seen; each batch comes from one dataset and
-shares one batch seed (one AR-Aug plan, so one image size). The samples themselves are ``train.data``'s.
+shares one batch seed (one AR-Aug plan, so one image size). The batches of the datasets follow each other
+round-robin (the authors' ``ConcatDataLoader``, items drawn with replacement) or in one shuffled order
+(``data.mix``). The samples themselves are ``train.data``'s.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from itertools import zip_longest
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from kbr.train.config import AugConfig, Config
-from kbr.train.data import DataError, DatasetSpec, SupportDataset, lookup
+from kbr.train.data import DataError, DatasetSpec, SupportDataset, lookup, lookup_key
 from kbr.train.interrupt import ignore_signals
+from kbr.train.sections import DataConfig, default_of
 
 
 class MixedDataset(torch.utils.data.Dataset):
@@ -37,24 +41,36 @@ class MixedDataset(torch.utils.data.Dataset):
 class MixedBatchSampler(torch.utils.data.Sampler):
     """Per epoch, ``n_per_epoch[d]`` targets of each dataset (redrawn every epoch), batched per dataset.
 
-    The batch order is shuffled and batches are dealt to ranks round-robin (equal counts per rank).
+    ``mix="round_robin"`` (the authors' ``ConcatDataLoader``, src/utils/loader.py, over datasets whose items are
+    drawn with replacement, src/datasets/base.py ``randomize``): one batch of each dataset in turn, in ``order``,
+    until the shorter ones run out. ``mix="shuffle"``: the items drawn without replacement (with it only when a
+    dataset has fewer targets than it draws), and the batches of all datasets in one shuffled order. Either way the
+    batches are dealt to ranks round-robin (equal counts per rank).
 
     Args:
         sizes: targets per dataset.
-        n_per_epoch: images per dataset per epoch (with replacement when larger than the dataset).
+        n_per_epoch: images per dataset per epoch.
         batch_size: per rank.
         seed: run seed.
         rank: this process's rank.
         world_size: number of processes.
+        mix: ``round_robin`` or ``shuffle``.
+        order: the dataset indices in round-robin order (None: as given).
     """
 
     def __init__(self, sizes: Sequence[int], n_per_epoch: Sequence[int], batch_size: int, seed: int = 0,
-                 rank: int = 0, world_size: int = 1):
+                 rank: int = 0, world_size: int = 1, mix: str = default_of(DataConfig, "mix"),
+                 order: Sequence[int] | None = None):
         if len(sizes) != len(n_per_epoch) or not sizes:
             raise ValueError("need one n_per_epoch per dataset")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        self.sizes, self.n = list(sizes), list(n_per_epoch)
+        if mix not in ("round_robin", "shuffle"):
+            raise ValueError(f"mix must be round_robin or shuffle, got {mix!r}")
+        self.order = list(range(len(sizes))) if order is None else [int(d) for d in order]
+        if sorted(self.order) != list(range(len(sizes))):
+            raise ValueError(f"order must be a permutation of the {len(sizes)} datasets, got {self.order}")
+        self.sizes, self.n, self.mix = list(sizes), list(n_per_epoch), mix
         self.batch_size, self.seed, self.rank, self.world_size = batch_size, seed, rank, world_size
         self.epoch, self.start = 0, 0
 
@@ -65,16 +81,24 @@ class MixedBatchSampler(torch.utils.data.Sampler):
     def batches(self) -> list[list[tuple[int, int, int, int]]]:
         """This rank's batches of the epoch, each a list of (dataset, target index, sample seed, batch seed)."""
         rng = np.random.default_rng([self.seed, self.epoch])
-        out = []
+        per_set: list[list] = []
         for d, (size, n) in enumerate(zip(self.sizes, self.n)):
-            idx = rng.choice(size, size=n, replace=n > size)
+            if self.mix == "round_robin":
+                idx = rng.integers(size, size=n)  # each item uniformly at random, as the authors' randomize
+            else:
+                idx = rng.choice(size, size=n, replace=n > size)
             seeds = rng.integers(1 << 62, size=n)
             bseeds = np.random.default_rng([self.seed, self.epoch, 1 + d]).integers(1 << 62, size=n // self.batch_size)
+            per_set.append([])
             for b in range(n // self.batch_size):
                 sl = slice(b * self.batch_size, (b + 1) * self.batch_size)
-                out.append([(d, int(i), int(s), int(bseeds[b])) for i, s in zip(idx[sl], seeds[sl])])
-        order = rng.permutation(len(out))
-        out = [out[i] for i in order]
+                per_set[d].append([(d, int(i), int(s), int(bseeds[b])) for i, s in zip(idx[sl], seeds[sl])])
+        if self.mix == "round_robin":
+            turns = zip_longest(*(per_set[d] for d in self.order))
+            out = [b for turn in turns for b in turn if b is not None]
+        else:
+            out = [b for batches in per_set for b in batches]
+            out = [out[i] for i in rng.permutation(len(out))]
         per_rank = len(out) // self.world_size
         return out[self.rank::self.world_size][:per_rank]
 
@@ -114,17 +138,36 @@ def _worker_init(_: int) -> None:
 
 
 def build_loader(datasets: Sequence[SupportDataset], n_per_epoch: Sequence[int], batch_size: int, workers: int,
-                 seed: int = 0, rank: int = 0, world_size: int = 1,
-                 pin_memory: bool = False) -> torch.utils.data.DataLoader:
+                 seed: int = 0, rank: int = 0, world_size: int = 1, pin_memory: bool = False,
+                 mix: str = default_of(DataConfig, "mix"),
+                 order: Sequence[int] | None = None) -> torch.utils.data.DataLoader:
     """A DataLoader over :class:`MixedDataset` with :class:`MixedBatchSampler` and :func:`collate`.
 
-    Each dataset applies its own augmentations (``SupportDataset``'s ``AugConfig``).
+    Each dataset applies its own augmentations (``SupportDataset``'s ``AugConfig``); ``mix`` and ``order`` are the
+    sampler's (:func:`mixing` gives a config's).
     """
-    sampler = MixedBatchSampler([len(d) for d in datasets], n_per_epoch, batch_size, seed, rank, world_size)
+    sampler = MixedBatchSampler([len(d) for d in datasets], n_per_epoch, batch_size, seed, rank, world_size, mix,
+                                order)
     return torch.utils.data.DataLoader(
         MixedDataset(datasets), batch_sampler=sampler, num_workers=workers,
         collate_fn=collate, pin_memory=pin_memory, worker_init_fn=_worker_init,
         persistent_workers=False, prefetch_factor=4 if workers > 0 else None)
+
+
+def mix_order(names: Sequence[str], order: Sequence[str]) -> list[int]:
+    """Dataset indices in round-robin order.
+
+    By the entry of ``order`` each name matches (the name, or a prefix of it, as ``train.data.lookup_key``), then
+    the datasets it does not name, in the given order.
+    """
+    table = {key: i for i, key in enumerate(order)}
+    rank = [table.get(lookup_key({**table, "default": None}, name), len(table)) for name in names]
+    return sorted(range(len(names)), key=lambda i: rank[i])
+
+
+def mixing(data: DataConfig, datasets: Sequence[SupportDataset]) -> dict:
+    """``mix`` and ``order`` of :func:`build_loader` for a config's ``data`` section and its training datasets."""
+    return {"mix": data.mix, "order": mix_order([d.spec.name for d in datasets], data.order)}
 
 
 def dataset_specs(cfg: Config, data: Sequence[str | Path]) -> list[DatasetSpec]:

@@ -182,6 +182,13 @@ class DataConfig(Section):
             never a target, as in the authors' loaders, which read a target's neighbours from every frame of its
             drive (``src/datasets/kitti_raw_lmdb.py``); false: a test frame is neither (no test image reaches the
             loss, and train targets next to one are dropped).
+        mix: how an epoch's batches (each of one dataset) follow each other. ``round_robin``, the authors'
+            (``src/utils/loader.py`` ``ConcatDataLoader``, ``src/datasets/base.py`` ``randomize``): one batch of each
+            dataset in turn, in ``order``, until the shorter ones run out, the longest alone at the end; each epoch's
+            items are drawn with replacement. ``shuffle``: the batches of all datasets in one shuffled order, each
+            epoch's items drawn without replacement (with it only when a dataset has fewer targets than it draws).
+        order: the round-robin's order, by dataset name or prefix (``train.data.lookup_key``); datasets it does not
+            name follow in ``--data`` order.
         video_K: which K each frame carries (the loss uses it when ``model.pose.learn_K`` is false): ``first``, its
             video's first frame's (the lowest frame number with K), as the authors keep one K per Mannequin clip
             (``api/data/lmdb/mannequin.py``); ``frame``, its own, and a target without one is refused.
@@ -199,6 +206,8 @@ class DataConfig(Section):
     jpeg_draft: bool = True
     val_seed: NonNegInt = 0
     test_supports: bool = True
+    mix: Literal["round_robin", "shuffle"] = "round_robin"
+    order: tuple[str, ...] = ()
     video_K: Literal["first", "frame"] = "first"
 
     @field_validator("n_per_epoch", "k_max")

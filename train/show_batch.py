@@ -24,7 +24,7 @@ from PIL import Image, ImageDraw
 
 from kbr.train.config import Config
 from kbr.train.data import SupportDataset, load_image
-from kbr.train.loader import MixedBatchSampler, MixedDataset, build_datasets
+from kbr.train.loader import MixedBatchSampler, MixedDataset, build_datasets, mixing
 
 TILE_H = 160  # display height of every image of a row
 GAP, TEXT_H = 6, 16
@@ -39,7 +39,7 @@ def draw_samples(cfg: Config, data: Sequence[str | Path], n: int = 16) -> tuple[
     sets = build_datasets(cfg, data, "train")  # the run's datasets, built exactly as ``fit`` builds them
     bs = cfg.data.batch_size
     n_per = [max(s.spec.n_per_epoch or 0, bs) for s in sets]
-    sampler = MixedBatchSampler([len(s) for s in sets], n_per, bs, cfg.seed)
+    sampler = MixedBatchSampler([len(s) for s in sets], n_per, bs, cfg.seed, **mixing(cfg.data, sets))
     mixed = MixedDataset(sets)
     keys = [key for batch in sampler.batches() for key in batch][:n]
     return sets, [mixed[key] for key in keys]

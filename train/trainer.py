@@ -48,7 +48,7 @@ from kbr.train.distributed import (
     wrap_ddp,
 )
 from kbr.train.interrupt import stop_on_signals
-from kbr.train.loader import build_datasets, build_loader
+from kbr.train.loader import build_datasets, build_loader, mixing
 from kbr.train.models.encoders import check_encoders
 from kbr.train.models.factory import format_param_counts, param_counts
 from kbr.train.monitor import CollapseMonitor
@@ -226,7 +226,7 @@ def fit(cfg: Config, data: Sequence[str | Path], out: str | Path, device: str = 
     val_sets = build_datasets(cfg, data, "val") if is_main else []
     n_per = [s.spec.n_per_epoch for s in train_sets]
     loader = build_loader(train_sets, n_per, dc.batch_size, dc.workers, seed, rank, world,
-                          pin_memory=dev.type == "cuda")
+                          pin_memory=dev.type == "cuda", **mixing(dc, train_sets))
     batches_per_epoch = len(loader.batch_sampler)
     if batches_per_epoch == 0:
         raise ConfigError(f"an epoch has no batch: n_per_epoch {n_per} with batch_size {dc.batch_size} x "

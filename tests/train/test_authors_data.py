@@ -55,3 +55,23 @@ def test_fixed_k_takes_the_first_frames_K_for_the_whole_clip(tmp_path):
     per_frame = load_config("fixed_k", ["data.video_K=frame"])
     with pytest.raises(DataError, match="2 train frames have no fx"):
         build_datasets(per_frame, [mc])
+
+
+def test_kbr_mixes_round_robin_in_the_authors_order_with_replacement(tmp_path):
+    from kbr.train.loader import MixedBatchSampler, mix_order
+    from kbr.train.show_batch import draw_samples
+    from tests.helpers import make_dataset
+
+    names = ["slowtv", "kitti_raw", "cribstv_mytours", "mannequin"]  # --data order, not the authors'
+    assert mix_order(names, load_config("kbr").data.order) == [1, 3, 0, 2]  # K, M, S, then CribsTV (by prefix)
+    s = MixedBatchSampler([100, 50, 60], [12, 4, 4], 2, seed=1, order=[1, 2, 0])
+    assert [b[0][0] for b in s.batches()] == [1, 2, 0, 1, 2, 0, 0, 0, 0, 0]  # the longest alone at the end
+    draws = [key[1] for b in MixedBatchSampler([50], [40], 40, seed=0).batches() for key in b]
+    assert len(set(draws)) < 40  # drawn with replacement, as the authors' randomize
+    ours = MixedBatchSampler([50], [40], 40, seed=0, mix="shuffle").batches()
+    assert len({key[1] for b in ours for key in b}) == 40  # without replacement
+    data = [make_dataset(tmp_path, n, size=(48, 64)) for n in ("slowtv", "kitti", "mannequin")]
+    small = ["data.workers=0", "model.depth.pretrained=false", "model.pose.pretrained=false"]
+    sets, items = draw_samples(load_config("kbr", small), data, n=16)  # the sampler fit and show-batch use
+    assert [it["dataset"] for it in items[::4]] == [1, 2, 0, 1]  # kbr: KITTI, Mannequin, SlowTV, KITTI, ...
+    assert load_config("kbr_pp").data.mix == "round_robin" and load_config("tiny").data.mix == "shuffle"

@@ -12,6 +12,8 @@ data:
   val_batches: 50           # x batch_size val targets per dataset, spread over every video (seed val_seed)
   val_seed: 0
   jpeg_draft: true          # decode JPEGs at 1/2, 1/4, 1/8 scale when the final resize allows it
+  mix: round_robin          # one batch of each dataset in turn, items drawn with replacement (ConcatDataLoader)
+  order: [kitti, mannequin, slowtv, cribstv]   # the authors' config order (cfg/kbr/default.yaml); CribsTV: last
   test_supports: true       # a benchmark's test frame may be a support, never a target (src/datasets/kitti_raw_lmdb.py)
   video_K: first            # one K per video, its first frame's (api/data/lmdb/mannequin.py); frame: each its own
 aug:

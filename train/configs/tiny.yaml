@@ -7,6 +7,7 @@ data:
   sizes: {}                 # 64x96 for every dataset (a config's per-dataset table replaces its base's whole)
   n_per_epoch: {default: 400}   # 400 samples (50 steps) an epoch for every dataset, whatever its name
   val_batches: 4
+  mix: shuffle              # the measured tiny runs mix shuffled batches, drawn without replacement (kbr: round_robin)
 aug:
   araug: 0.0                # no AR-Aug: in 300 CPU steps it only slows learning (docs/experiments/2026-12-tiny-and-the-slow-room.md; kbr keeps it)
   araug_ref: null           # with aug.araug > 0, the AR-Aug reference is each dataset's network size
