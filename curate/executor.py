@@ -21,7 +21,7 @@ from typing import Protocol, TypeVar
 
 from rich.console import Console
 
-from kbr.curate.download.limiter import DownloadLimiter, Limits
+from kbr.curate.download.limiter import DownloadLimiter, LimiterClient, Limits
 from kbr.curate.status import CRASHED, IO_ERROR, LOST, StageResult
 from kbr.curate.util import die_with_parent, disk_error, release_inherited_locks, worker_count
 
@@ -164,9 +164,28 @@ class _Manager(BaseManager):
     pass
 
 
-def _worker_init(parent: int) -> None:
+_STARTED = None  # a pool worker's view of the round's shared array: task index -> pid of the worker running it
+
+
+def _worker_init(parent: int, started=None) -> None:
     """Pool worker start: die with the driver, keep the run lock (`curate.util.die_with_parent`)."""
+    global _STARTED
+    _STARTED = started
     die_with_parent(parent)
+
+
+def _tracked(fn: Callable[[T], StageResult], i: int, task: T) -> StageResult:
+    """Run `fn` on task `i` in a pool worker, after saying which process runs it (`LocalExecutor.map`)."""
+    if _STARTED is not None:
+        _STARTED[i] = os.getpid()
+    return fn(task)
+
+
+def _dead_on_their_own(processes: dict) -> set[int]:
+    """Pids of the pool's processes that died by themselves, not stopped (SIGTERM) by the broken pool."""
+    import signal
+
+    return {pid for pid, p in processes.items() if p.exitcode not in (None, 0, -signal.SIGTERM)}
 
 
 def _helper_init(parent: int) -> None:
@@ -181,8 +200,9 @@ _Manager.register("Limiter", DownloadLimiter)
 class LocalExecutor:
     """``jobs`` processes on this machine (jobs=1: in this process).
 
-    A worker process that dies breaks the whole pool, and nothing tells which task killed it; so the
-    tasks that had not finished are run again in a fresh pool, up to `retries` times, as Ray would. Workers die
+    A worker process that dies breaks the whole pool (the pool stops the other workers); the tasks that had not
+    finished are run again in a fresh pool. Each worker says which task it runs, so only the task whose worker
+    died counts a death: after `retries` + 1 deaths it is a `LOST` row, as Ray would make it. Workers die
     with the driver (kill -9 included) and hold the run lock while they live (`curate.util.die_with_parent`).
     """
 
@@ -207,7 +227,7 @@ class LocalExecutor:
             else:
                 self._manager = _Manager()
                 self._manager.start(_helper_init, (os.getpid(),))
-                self._limiter = self._manager.Limiter(self.limits)
+                self._limiter = LimiterClient(self._manager.Limiter(self.limits))
         return self._limiter
 
     def map(self, fn: Callable[[T], StageResult], tasks: Sequence[T], stage: str) -> Iterator[tuple[int, StageResult]]:
@@ -220,28 +240,44 @@ class LocalExecutor:
                     result = raised_row(task, e)
                 yield i, result
             return
-        todo, error = list(range(len(tasks))), ""
-        for _ in range(self.retries + 1):
+        import multiprocessing
+
+        todo, deaths = list(range(len(tasks))), [0] * len(tasks)
+        while todo:
             broken = []
+            started = multiprocessing.Array("l", len(tasks), lock=False)  # task index -> pid running it (0: none)
             workers = worker_count(self.jobs, len(todo))  # (the CPUs, the videos left)
-            with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(os.getpid(),)) as pool:
-                futures = {pool.submit(fn, tasks[i]): i for i in todo}
+            with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init,
+                                     initargs=(os.getpid(), started)) as pool:
+                processes = getattr(pool, "_processes", {})  # (the very dict the pool fills as it starts them)
+                futures = {pool.submit(_tracked, fn, i, tasks[i]): i for i in todo}
                 for fut in as_completed(futures):
                     i = futures[fut]
                     try:
                         result = fut.result()
-                    except BrokenProcessPool as e:
+                    except BrokenProcessPool:
                         broken.append(i)
-                        error = f"worker process died: {type(e).__name__}: {e}"
                         continue
                     except Exception as e:  # fn raised: a bug (or a full disk), reported in the row, not retried
                         result = raised_row(tasks[i], e)
                     yield i, result
+                processes = dict(processes or {})
             if not broken:
                 return
-            todo = sorted(broken)
-        for i in todo:
-            yield i, lost_row(tasks[i], error)
+            # The pool stops every worker when one dies; only the tasks the dead ones were running count a death,
+            # the others (waiting, or stopped half-way by the pool) run again as if nothing happened. When the
+            # dead worker cannot be told (stopped by a SIGTERM of its own), every task that had started counts one.
+            dead = _dead_on_their_own(processes)
+            charged = [i for i in broken if started[i] in dead] or [i for i in broken if started[i]] or broken
+            for i in charged:
+                deaths[i] += 1
+            for i in charged:
+                if deaths[i] > self.retries:
+                    code = next((p.exitcode for pid, p in processes.items() if pid == started[i]), None)
+                    how = f" (signal {-code})" if isinstance(code, int) and code < 0 else ""
+                    yield i, lost_row(tasks[i], f"worker process died{how} while running it, "
+                                                f"{deaths[i]} time{'s' if deaths[i] > 1 else ''}")
+            todo = sorted(i for i in broken if deaths[i] <= self.retries)
 
     def close(self) -> None:
         """Shut down the limiter's manager process, if one was started."""

@@ -27,7 +27,7 @@ from kbr.curate.config import CurateConfig
 from kbr.curate.curated import curated_options
 from kbr.curate.download.cookies import sweep_cookie_copies
 from kbr.curate.download.fetch import DownloadTask, fetch_video, invalidate
-from kbr.curate.download.limiter import Limits
+from kbr.curate.download.limiter import LimiterGone, Limits
 from kbr.curate.executor import STAGES, Executor, ExecutorError, LocalExecutor, RayOptions, StageResult, T, console
 from kbr.curate.frames import DONE, FAILED, FrameTask, extract_video, params_options, recover_swaps, verify
 from kbr.curate.index import index_dir
@@ -84,7 +84,7 @@ def download_stage(rows: list[ManifestRow], cfg: CurateConfig, ex: Executor) -> 
     if limiter is not None:
         try:
             atomic_write_json(cfg.data_dir / "report" / "downloads.json", download_report(limiter.stats(), cfg))
-        except OSError:  # a full disk: the rows say so; this report comes back with the next run
+        except (OSError, LimiterGone):  # a full disk, a dead limiter: the rows say so; the next run writes it
             pass
     for task, res in zip(tasks, results):
         if res["status"] not in RERUN:

@@ -223,6 +223,41 @@ def die_with_parent(parent: int) -> None:
         threading.Thread(target=watch, name="kbr-parent-watch", daemon=True).start()
 
 
+def _lock_folder(data_dir: Path, path: Path, wait: bool, on_wait: Callable[[str], None] | None) -> int | None:
+    """Hold ``flock`` on the folder `data_dir` as well as on its lock file `path`; the folder's fd.
+
+    The lock file can be deleted while a run holds it (by hand, by a sweep); a second run would then create a
+    new file and lock that. The folder cannot go while it holds the dataset, so its lock is the one that stays.
+    Where folders cannot be locked (NFS emulates flock with fcntl locks, which need a file open for writing),
+    the lock file alone holds. None then.
+
+    Raises:
+        LockHeld: another run holds the folder (its lock file was deleted), and `wait` is false.
+    """
+    import fcntl
+
+    try:
+        dfd = os.open(data_dir, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return None
+    try:
+        fcntl.flock(dfd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        msg = (f"another kbr curate run holds {data_dir} (pid unknown: the lock file {path} was deleted while it "
+               "ran)")
+        if not wait:
+            os.close(dfd)
+            raise LockHeld(f"{msg}: wait for it to finish, or pass --wait to start when it does") from None
+        if on_wait is not None:
+            on_wait(f"waiting: {msg}")
+        fcntl.flock(dfd, fcntl.LOCK_EX)
+    except OSError:  # folders cannot be locked here
+        os.close(dfd)
+        return None
+    _HELD.add(dfd)
+    return dfd
+
+
 def _holder(fd: int, tries: int = 40) -> str:
     """``pid N, started T`` of the run holding the lock behind `fd`, read from the lock file."""
     info: dict = {}
@@ -246,7 +281,8 @@ def run_lock(data_dir: Path, wait: bool = False, on_wait: Callable[[str], None] 
     """Hold the exclusive lock ``<data_dir>/.lock`` (``fcntl.flock``) for the duration of the block.
 
     The OS releases it when this process dies, however it dies; the file itself stays and holds the pid
-    and start time of the last run that took it.
+    and start time of the last run that took it. The folder `data_dir` itself is locked too, so a lock file
+    deleted (or replaced) while a run holds it lets no second run in (`_lock_folder`).
 
     Args:
         data_dir: ``<root>/<dataset>``.
@@ -268,6 +304,7 @@ def run_lock(data_dir: Path, wait: bool = False, on_wait: Callable[[str], None] 
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as e:
         raise LockError(f"cannot create the run lock {path}: {e.strerror or e}") from None
+    folder = None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -280,6 +317,7 @@ def run_lock(data_dir: Path, wait: bool = False, on_wait: Callable[[str], None] 
                 on_wait(f"waiting for another kbr curate run ({who}) to release {data_dir}")
             fcntl.flock(fd, fcntl.LOCK_EX)
         _HELD.add(fd)
+        folder = _lock_folder(Path(data_dir), path, wait, on_wait)
         stamp = {"pid": os.getpid(), "host": socket.gethostname(),
                  "started": datetime.now().astimezone().isoformat(sep=" ", timespec="seconds")}
         try:
@@ -289,5 +327,7 @@ def run_lock(data_dir: Path, wait: bool = False, on_wait: Callable[[str], None] 
             pass
         yield path
     finally:
-        _HELD.discard(fd)
-        os.close(fd)  # releases the lock
+        for held in (fd, folder):
+            if held is not None:
+                _HELD.discard(held)
+                os.close(held)  # releases the lock

@@ -23,6 +23,7 @@ import time
 from functools import partial
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from urllib.parse import unquote
 
 import numpy as np
 from PIL import Image
@@ -47,7 +48,8 @@ def write_manifest(path: Path, rows: list[dict], columns: list[str] | None = Non
 class _Handler(SimpleHTTPRequestHandler):
     """Serves the fixture folder and records every request path.
 
-    ``/truncated/<f>`` serves the first half of a file; ``/status/<code>/<anything>`` answers that HTTP code.
+    ``/truncated/<f>`` serves the first half of a file; ``/status/<code>/<anything>`` answers that HTTP code;
+    ``/redirect/<host>/<path>`` answers 302 to ``http://<host>/<path>``.
     """
 
     def log_message(self, *args) -> None:  # keep pytest output clean
@@ -57,6 +59,12 @@ class _Handler(SimpleHTTPRequestHandler):
         self.server.requests.append(self.path)
         if self.path.startswith("/status/"):
             self.send_error(int(self.path.split("/")[2]))
+            return
+        if self.path.startswith("/redirect/"):
+            self.send_response(302)
+            self.send_header("Location", "http://" + unquote(self.path.removeprefix("/redirect/")))
+            self.send_header("Content-Length", "0")
+            self.end_headers()
             return
         if self.path.startswith("/truncated/"):
             data = (Path(self.directory) / self.path.removeprefix("/truncated/")).read_bytes()

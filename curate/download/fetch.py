@@ -25,7 +25,8 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from kbr.curate.download.cookies import private_cookies
-from kbr.curate.download.limiter import Limits, slot
+from kbr.curate.download.guard import guarded
+from kbr.curate.download.limiter import LimiterGone, Limits, slot
 from kbr.curate.manifest import ManifestRow, link_local
 from kbr.curate.status import (
     CORRUPT_UPSTREAM,
@@ -198,7 +199,8 @@ def link_local_target(url: str) -> str | None:
 
     The manifest already refuses such addresses written out (`curate.manifest.link_local`); this catches a
     name that resolves to one (``metadata.google.internal``, wildcard DNS like ``*.nip.io``). A name that does
-    not resolve here is left to yt-dlp (it may go through ``--proxy``). Redirects are not checked.
+    not resolve here is left to yt-dlp (it may go through ``--proxy``). Redirects, and a name that resolves
+    otherwise when yt-dlp connects, are refused at the connection (`curate.download.guard`).
     """
     host = urlparse(url).hostname
     if not host:
@@ -224,13 +226,16 @@ def _attempt(row: ManifestRow, opts: DownloadOptions, work: Path) -> tuple[str, 
     log = _Log()
     work.mkdir(parents=True, exist_ok=True)
     try:
-        with private_cookies(opts.cookies) as cookies, \
+        with guarded() as refused, private_cookies(opts.cookies) as cookies, \
                 _private_ydl()(ydl_params(replace(opts, cookies=cookies), work, row.video_id, log)) as ydl:
             info = ydl.extract_info(row.url, download=True)
-    except yt_dlp.utils.DownloadError as e:
-        msg = str(e).removeprefix("ERROR: ").strip()
-        return classify(msg), msg.splitlines()[0][:500], {}
     except Exception as e:  # a yt-dlp bug or an unexpected network failure: still one row's problem
+        if refused:  # a redirect (or a name) led to a link-local address: refused as the manifest refuses it
+            return LINK_LOCAL, (f"{redact_url(row.url)} led (by a redirect or a host name) to the link-local "
+                                f"address {refused[0]} (cloud metadata services): refused"), {}
+        if isinstance(e, yt_dlp.utils.DownloadError):
+            msg = str(e).removeprefix("ERROR: ").strip()
+            return classify(msg), msg.splitlines()[0][:500], {}
         return classify(f"{type(e).__name__}: {e}"), f"{type(e).__name__}: {e}"[:500], {}
     downloads = info.get("requested_downloads") or [info]
     file = Path(downloads[0].get("filepath") or downloads[0].get("_filename") or "")
@@ -318,14 +323,21 @@ def _download(task: DownloadTask, prev: dict) -> dict:
            "attempts": prev.get("attempts", 0), "corrupt_downloads": prev.get("corrupt_downloads", 0)}
     for n in range(opts.retries + 1):
         rec["attempts"] += 1
-        with slot(task.limiter, f"{row.video_id}:{n}:{os.getpid()}:{uuid.uuid4().hex[:8]}"):
-            status, error, facts = _attempt(row, opts, work)
+        try:
+            with slot(task.limiter, f"{row.video_id}:{n}:{os.getpid()}:{uuid.uuid4().hex[:8]}"):
+                status, error, facts = _attempt(row, opts, work)
+        except LimiterGone as e:  # no budget to download under: not fetched this run, retried by the next
+            rec.update(status="download_error", error=f"{e}: not downloaded, the next run tries again")
+            return rec
         if status == OK:
             break
         rec.update(status=status, error=redact_url(error or "") or None)
         delay = _backoff(n, status, opts)
         if status in LONG_BACKOFF and task.limiter is not None:
-            task.limiter.pause(delay)  # the egress IP is flagged: every worker waits, not just this one
+            try:
+                task.limiter.pause(delay)  # the egress IP is flagged: every worker waits, not just this one
+            except LimiterGone:
+                pass
         if status == IO_ERROR:  # a full disk: the partial file would keep it full (and the index unwritten)
             shutil.rmtree(work, ignore_errors=True)
             return rec

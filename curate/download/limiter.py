@@ -12,6 +12,10 @@ machines never compare clocks):
 - at most ``concurrent`` downloads hold a slot at once; a slot whose holder stops renewing it (a killed
   worker) is taken back after ``lease_s``;
 - after `pause` (a rate limit or bot check seen by any worker), nobody starts before the pause ends.
+
+A limiter that lives in another process (`LimiterClient`) and goes away (its helper killed) raises
+`LimiterGone` from every call: `slot` lets a download that already holds its slot finish, and one that
+has not started fails as a status row (`curate.download.fetch`), never a crash of the worker.
 """
 
 from __future__ import annotations
@@ -118,12 +122,77 @@ class DownloadLimiter:
         return {"starts": list(self.starts), "holding": len(self.leases)}
 
 
+class LimiterGone(RuntimeError):
+    """The run's shared limiter cannot be reached any more (its helper process died)."""
+
+
+_GONE = (OSError, EOFError, ValueError)  # a refused or broken connection; a closed one (ValueError)
+
+
+class LimiterClient:
+    """A picklable handle on a `DownloadLimiter` served by a multiprocessing manager (`curate.executor`).
+
+    A manager's own proxy connects to its server as soon as it is unpickled, so a task that carries it into a
+    pool worker kills the worker when the server is gone (a traceback, the pool broken, every row lost). This
+    handle keeps only the proxy's token and connects on first use, and every call to a server that is gone
+    raises `LimiterGone`.
+    """
+
+    def __init__(self, proxy) -> None:
+        self._token, self._proxy = proxy._token, proxy
+
+    def __getstate__(self) -> dict:
+        return {"token": self._token}
+
+    def __setstate__(self, state: dict) -> None:
+        self._token, self._proxy = state["token"], None
+
+    def _call(self, name: str, *args):
+        from multiprocessing import current_process
+        from multiprocessing.managers import AutoProxy
+
+        try:
+            if self._proxy is None:  # the worker's own authkey is the run's (inherited from the driver)
+                self._proxy = AutoProxy(self._token, "pickle", authkey=current_process().authkey, incref=False)
+            return self._proxy._callmethod(name, args)
+        except _GONE as e:
+            raise LimiterGone(f"the run's download limiter stopped ({type(e).__name__})") from None
+
+    def try_acquire(self, holder: str) -> float:
+        """See `DownloadLimiter.try_acquire`."""
+        return self._call("try_acquire", holder)
+
+    def renew(self, holder: str) -> bool:
+        """See `DownloadLimiter.renew`."""
+        return self._call("renew", holder)
+
+    def release(self, holder: str) -> None:
+        """See `DownloadLimiter.release`."""
+        self._call("release", holder)
+
+    def pause(self, seconds: float) -> None:
+        """See `DownloadLimiter.pause`."""
+        self._call("pause", seconds)
+
+    def renew_every(self) -> float:
+        """See `DownloadLimiter.renew_every`."""
+        return self._call("renew_every")
+
+    def stats(self) -> dict:
+        """See `DownloadLimiter.stats`."""
+        return self._call("stats")
+
+
 @contextmanager
 def slot(limiter, holder: str, max_sleep_s: float = 5.0) -> Iterator[None]:
     """Hold one download slot of `limiter` (any object with the `DownloadLimiter` methods) for the block.
 
     Sleeps in steps of at most `max_sleep_s` until granted, then renews the lease from a background
     thread so a long download keeps its slot while a killed worker loses it after ``lease_s``.
+
+    Raises:
+        LimiterGone: the limiter went away before the slot was granted (nothing was downloaded). Once the
+            slot is held, a limiter that goes away no longer matters: the block runs to its end.
     """
     if limiter is None:
         yield
@@ -131,7 +200,10 @@ def slot(limiter, holder: str, max_sleep_s: float = 5.0) -> Iterator[None]:
     while (wait := limiter.try_acquire(holder)) > 0:
         time.sleep(min(wait, max_sleep_s))
     stop = threading.Event()
-    every = limiter.renew_every()
+    try:
+        every = limiter.renew_every()
+    except LimiterGone:
+        every = 30.0  # (each renewal then ends the renewer at once)
     renewer = threading.Thread(target=_renew_until, args=(limiter, holder, stop, every), daemon=True)
     renewer.start()
     try:
@@ -139,7 +211,10 @@ def slot(limiter, holder: str, max_sleep_s: float = 5.0) -> Iterator[None]:
     finally:
         stop.set()
         renewer.join()
-        limiter.release(holder)
+        try:
+            limiter.release(holder)
+        except LimiterGone:  # the slot went with the limiter
+            pass
 
 
 def _renew_until(limiter, holder: str, stop: threading.Event, every: float) -> None:

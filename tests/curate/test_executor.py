@@ -51,6 +51,28 @@ def test_a_raising_worker_is_a_status_row(tmp_path, jobs):
     assert rows[1]["error"] == "ZeroDivisionError: a bug in the worker"
 
 
+def _die_on_bad(task: FrameTask) -> dict:
+    import os
+    import signal
+    import time
+
+    time.sleep(0.3 if task.video_id == "bad" else 1.5)
+    if task.video_id == "bad":
+        os.kill(os.getpid(), signal.SIGKILL)
+    return {"video_id": task.video_id, "status": "ok", "error": None}
+
+
+def test_only_the_task_whose_worker_died_is_lost(tmp_path):
+    """--worker-retries 0: the healthy task that shared the broken pool runs again, it is not lost with it."""
+    tasks = [FrameTask(vid, tmp_path, tmp_path, tmp_path, None) for vid in ("a", "bad", "c")]
+    rows = dict(LocalExecutor(2, retries=0).map(_die_on_bad, tasks, "frames"))
+    assert [rows[i]["status"] for i in range(3)] == ["ok", "worker_lost", "ok"], rows
+    assert rows[1]["error"].startswith("worker process died (signal 9)"), rows[1]
+    rows = dict(LocalExecutor(2, retries=1).map(_die_on_bad, tasks, "frames"))
+    assert [rows[i]["status"] for i in range(3)] == ["ok", "worker_lost", "ok"], rows
+    assert "2 times" in rows[1]["error"], rows[1]
+
+
 def test_killed_pool_worker_is_retried_or_reported(tmp_path, long_videos):
     """--jobs 2: a killed worker process breaks the pool; its unfinished videos are rerun in a fresh one."""
     base = ["all", long_videos, "--trim-s", "1", "--retries", "0"]
@@ -65,6 +87,7 @@ def test_killed_pool_worker_is_retried_or_reported(tmp_path, long_videos):
     assert proc.wait(timeout=300) == 1, proc.stderr.read()[-3000:]
     rows = {r["video_id"]: r for r in tables(root, "k")[0].to_pylist()}
     assert rows["l1"]["status"] == "worker_lost" and "worker process died" in rows["l1"]["error"], rows["l1"]
+    assert rows["l2"]["status"] == "ok", rows["l2"]  # it shared the broken pool: run again, not lost
 
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     kill_worker(proc, video, frames, marker="curate")

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
 from kbr.curate.download.limiter import DownloadLimiter, Limits, slot
-from tests.helpers import curate, max_in_window, tables, url_rows, write_manifest
+from tests.helpers import REPO, curate, holders, max_in_window, tables, url_rows, write_manifest
 
 
 class Clock:
@@ -145,3 +150,42 @@ def test_a_rate_limit_pauses_every_later_download(tmp_path, server, videos):
     assert vt.column("status").to_pylist() == ["rate_limited", "not_extracted"]
     starts = json.loads((tmp_path / "d" / "rl" / "report" / "downloads.json").read_text())["starts_s"]
     assert len(starts) == 2 and starts[1] >= 2.0  # the pause the 429 set, though this row never saw a 429
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for p in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            if Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[1] == str(pid):
+                kids.append(int(p))
+        except OSError:
+            continue
+    return kids
+
+
+def test_a_killed_limiter_helper_keeps_every_row(tmp_path, server, videos):
+    """--jobs 2: the limiter's helper process killed mid-run: the download under way finishes, the videos still
+    waiting for a slot are one ``download_error`` line each (retried by the next run), and the index is written."""
+    manifest = write_manifest(tmp_path / "lk.csv", url_rows(server, {"a": "v25.mp4", "b": "v30.mp4", "c": "v25.mp4"}))
+    root = tmp_path / "d"
+    cmd = [sys.executable, "-m", "kbr.curate", "download", str(manifest), "--root", str(root), "--jobs", "2",
+           "--retries", "0", "--max-concurrent-downloads", "1", "--limit-rate", "20K"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline, lock, helper = time.time() + 120, root / "lk" / ".lock", None
+    while helper is None and time.time() < deadline and proc.poll() is None:
+        if list((root / "lk" / "videos").glob(".tmp-*")):  # a download holds the one slot, the others wait
+            helpers = [p for p in _children(proc.pid) if p not in holders(lock)]  # the helper drops the lock
+            if helpers:
+                helper = helpers[0]
+                os.kill(helper, signal.SIGKILL)
+        time.sleep(0.02)
+    assert helper is not None, "no limiter helper found"
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1 and "Traceback" not in err, err[-3000:]
+    rows = {r["video_id"]: r for r in tables(root, "lk")[0].to_pylist()}
+    assert sorted(rows) == ["a", "b", "c"], rows
+    lost = [v for v, r in rows.items() if r["status"] == "download_error"]
+    assert lost and all("download limiter stopped" in rows[v]["error"] for v in lost), rows
+    assert any(r["status"] == "not_extracted" for r in rows.values()), rows  # the download under way finished
+    assert sum("download limiter stopped" in line for line in err.splitlines()) == len(lost), err
+    assert curate("download", manifest, "--root", root, "--retries", "0").exit_code == 0  # the next run gets them

@@ -1,14 +1,15 @@
 """Smaller faults of a run: typer's range errors, a report that cannot be written after the index was, another
-``--kind`` over a curated dataset, one killed worker with ``--worker-retries 0``."""
+``--kind`` over a curated dataset, a lock file deleted under a run."""
 
 from __future__ import annotations
 
 import pyarrow.parquet as pq
 import pytest
 
+from kbr.curate.util import run_lock
 from kbr.eval.synth.clips import render_video
 from tests.curate.test_input import refused
-from tests.helpers import curate, tables, write_manifest
+from tests.helpers import curate, tables, url_rows, write_manifest
 
 QUICK = ["--trim-s", "0", "--keep", "10", "--every", "25", "--split-gap", "2"]
 
@@ -48,3 +49,32 @@ def test_another_kind_never_empties_a_curated_index(tmp_path, clip_manifest):
         res = curate(command, clip_manifest, "--root", root, "--kind", "cribstv")
         assert res.exit_code == 2 and "was curated as slowtv" in res.output, res.output
     assert pq.read_table(root / "slow" / "index" / "frames.parquet").equals(before)
+
+
+def test_a_deleted_lock_file_lets_no_second_run_in(tmp_path, clip_manifest):
+    """The lock file removed while a run holds the dataset: a second run is still refused (exit 2), or waits."""
+    root = tmp_path / "d"
+    with run_lock(root / "slow") as lock:
+        lock.unlink()
+        res = curate("all", clip_manifest, "--root", root, *QUICK)
+        assert res.exit_code == 2 and "another kbr curate run" in res.output, res.output
+        assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1, res.output
+        assert not (root / "slow" / "index").exists()
+    assert curate("all", clip_manifest, "--root", root, *QUICK).exit_code == 0  # free once the holder is gone
+
+
+def test_a_redirect_to_a_link_local_address_is_refused(tmp_path, server, videos):
+    """A URL that redirects to a link-local address (any spelling) is refused like one written in the manifest;
+    a redirect elsewhere is followed."""
+    port = server.httpd.server_port
+    rows = url_rows(server, {"meta": "redirect/169.254.169.254/latest/meta-data/",
+                             "six": "redirect/[::ffff:169.254.169.254]/computeMetadata/v1/",
+                             "fine": f"redirect/127.0.0.1:{port}/v25.mp4"})
+    manifest = write_manifest(tmp_path / "rd.csv", rows)
+    res = curate("download", manifest, "--root", tmp_path / "d", "--retries", "0", "--socket-timeout", "5")
+    assert res.exit_code == 1, res.output  # (the loopback server's own tracebacks, a client gone, share stderr)
+    got = {r["video_id"]: r for r in tables(tmp_path / "d", "rd")[0].to_pylist()}
+    assert got["fine"]["status"] == "not_extracted", got["fine"]  # downloaded
+    for vid, address in (("meta", "169.254.169.254"), ("six", "::ffff:169.254.169.254")):
+        assert got[vid]["status"] == "link_local", got[vid]
+        assert f"link-local address {address}" in got[vid]["error"], got[vid]
