@@ -20,6 +20,15 @@ from kbr.train.checks import check_shape
 from kbr.train.config import AugConfig
 
 RANDAUG_OPS = ("identity", "autocontrast", "equalize", "sharpness", "brightness", "color", "contrast")
+# aug.randaug_policy=authors: the nearest RandAugment the authors wrote (jspenmar/monodepth_benchmark
+# src/utils/autoaugment.py, torchvision's with the geometric ops removed): these 9 ops, drawn with replacement, at
+# magnitude bin 9 of 31: factor ops 1 +- linspace(0, 0.9, 31)[9] = 1 +- 0.27, Posterize to 7 bits, Solarize
+# above linspace(255, 0, 31)[9] = 178.5 of 255.
+AUTHORS_RANDAUG_OPS = ("identity", "brightness", "color", "contrast", "sharpness", "posterize", "solarize",
+                       "autocontrast", "equalize")
+AUTHORS_MAGNITUDE = 0.27 / 0.9  # our signed magnitude whose factor 1 + 0.9 m is theirs, 1 +- 0.27
+POSTERIZE_BITS = 7  # 8 - round(9 / ((31 - 1) / 4))
+SOLARIZE_AT = 178.5 / 255
 FILL_MODES = ("white", "black", "grey", "colour", "noise")
 
 
@@ -76,12 +85,19 @@ def randaug_op(x: torch.Tensor, op: str, magnitude: float) -> torch.Tensor:
     Args:
         x: (N, 3, H, W) in [0, 1].
         op: one of :data:`RANDAUG_OPS`.
-        magnitude: signed strength in [-1, 1]; factor-style ops use ``1 + 0.9 * magnitude``.
+        magnitude: signed strength in [-1, 1]; factor-style ops use ``1 + 0.9 * magnitude``. ``posterize``
+            (to :data:`POSTERIZE_BITS` bits) and ``solarize`` (above :data:`SOLARIZE_AT`), the authors' policy's
+            own ops, have their fixed strength and ignore it.
     """
     _check_views(x)
     factor = 1 + 0.9 * magnitude
     if op == "identity":
         return x
+    if op == "posterize":  # torchvision's on 8-bit pixels: keep the top bits
+        mask = 0xFF ^ ((1 << (8 - POSTERIZE_BITS)) - 1)
+        return ((x * 255).round().to(torch.uint8) & mask).to(x.dtype) / 255
+    if op == "solarize":
+        return torch.where(x >= SOLARIZE_AT, 1 - x, x)
     if op == "autocontrast":
         return autocontrast(x)
     if op == "equalize":
@@ -94,7 +110,7 @@ def randaug_op(x: torch.Tensor, op: str, magnitude: float) -> torch.Tensor:
         return adjust_saturation(x, factor).clamp(0, 1)
     if op == "contrast":
         return adjust_contrast_with_mean_subtraction(x, factor).clamp(0, 1)
-    raise ValueError(f"unknown RandAugment op {op!r}; choose from {RANDAUG_OPS}")
+    raise ValueError(f"unknown RandAugment op {op!r}; choose from {AUTHORS_RANDAUG_OPS}")
 
 
 def cutout(x: torch.Tensor, box: tuple[int, int, int, int], fill: str, rng: np.random.Generator | None = None,
@@ -146,9 +162,13 @@ def photometric_plan(cfg: AugConfig, rng: np.random.Generator, hw: tuple[int, in
                      rng.uniform(*cfg.hue), tuple(int(i) for i in rng.permutation(4))))
         log.append("jitter")
     if rng.random() < cfg.randaug:
-        # a random subset of randaug_ops ops, each once (KBR++: "a random subset of three")
-        ops = [RANDAUG_OPS[i] for i in rng.choice(len(RANDAUG_OPS), size=cfg.randaug_ops, replace=False)]
-        plan += [("randaug", op, rng.uniform(-1, 1)) for op in ops]
+        if cfg.randaug_policy == "authors":  # with replacement from 9, at one magnitude with a random sign
+            ops = [AUTHORS_RANDAUG_OPS[i] for i in rng.integers(len(AUTHORS_RANDAUG_OPS), size=cfg.randaug_ops)]
+            signs = rng.integers(2, size=len(ops))
+            plan += [("randaug", op, AUTHORS_MAGNITUDE * (1 - 2 * int(sg))) for op, sg in zip(ops, signs)]
+        else:  # a random subset of randaug_ops ops, each once (KBR++: "a random subset of three")
+            ops = [RANDAUG_OPS[i] for i in rng.choice(len(RANDAUG_OPS), size=cfg.randaug_ops, replace=False)]
+            plan += [("randaug", op, rng.uniform(-1, 1)) for op in ops]
         log.append("randaug " + "+".join(ops))
     if rng.random() < cfg.cutout:
         H, W = hw

@@ -255,6 +255,10 @@ class AugConfig(Section):
         jitter: colour-jitter probability; ``brightness``, ``contrast``, ``saturation`` and ``hue`` are its ranges
             (hue as a fraction of a turn).
         randaug: probability of RandAugment's photometric ops; ``randaug_ops`` of them per sample.
+        randaug_policy: ``kbr``: a subset of ``train.augment.RANDAUG_OPS`` (each once), each at a magnitude drawn
+            from U(-1, 1) (factor ``1 + 0.9 m``); ``authors``: the nearest code of the authors (monodepth_benchmark
+            ``src/utils/autoaugment.py``): ``train.augment.AUTHORS_RANDAUG_OPS`` (9, Posterize and Solarize among
+            them) drawn with replacement, at magnitude bin 9 of 31 (factor 1 +- 0.27).
         cutout: CutOut probability; ``cutout_frac``: the box side as a fraction of the image side.
         araug: AR-Aug probability; ``araug_scale``: crop_min, crop_max of the authors' ``aspect_ratio_aug``.
         araug_ref: reference shape of the resize (None: the dataset's network size).
@@ -271,6 +275,7 @@ class AugConfig(Section):
     hue: tuple[float, float] = (-0.1, 0.1)
     randaug: Prob = 0.3
     randaug_ops: Annotated[int, Field(ge=0, le=7)] = 3  # of train.augment.RANDAUG_OPS' 7, each at most once
+    randaug_policy: Literal["kbr", "authors"] = "kbr"
     cutout: Prob = 0.3
     cutout_frac: tuple[float, float] = (0.1, 0.5)
     araug: Prob = 0.7

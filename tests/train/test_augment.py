@@ -210,3 +210,26 @@ def test_cutout_fill_is_drawn_per_iteration(mini):
                  for i in range(5)}
         assert len(fills) == 1, fills
     assert len({next(a for a in ds[(0, 1, b)]["meta"]["augs"] if a.startswith("cutout")) for b in range(40)}) > 2
+
+
+def test_randaug_authors_policy_draws_nine_ops_with_replacement_at_bin_9():
+    """aug.randaug_policy=authors: monodepth_benchmark's RandAugment (photometric torchvision ops, bin 9 of 31)."""
+    import torchvision.transforms.functional as TF
+
+    from kbr.train.augment import AUTHORS_RANDAUG_OPS, photometric_plan
+
+    cfg = AugConfig(jitter=0, randaug=1.0, cutout=0, randaug_ops=3, randaug_policy="authors")
+    plans = [[op for op in photometric_plan(cfg, np.random.default_rng(seed), (8, 8)) if op[0] == "randaug"]
+             for seed in range(300)]
+    assert all(len(p) == 3 for p in plans)
+    assert {op[1] for p in plans for op in p} == set(AUTHORS_RANDAUG_OPS)  # Posterize and Solarize among them
+    assert any(len({op[1] for op in p}) < 3 for p in plans)  # with replacement
+    assert {round(1 + 0.9 * op[2], 6) for p in plans for op in p} == {0.73, 1.27}  # 1 +- linspace(0, .9, 31)[9]
+    x8 = torch.randint(0, 256, (2, 3, 8, 8), dtype=torch.uint8)
+    x = x8.float() / 255
+    for op, theirs in (("posterize", TF.posterize(x8, 7)), ("solarize", TF.solarize(x8, 178.5)),
+                       ("brightness", TF.adjust_brightness(x8, 1.27))):
+        torch.testing.assert_close(randaug_op(x, op, 0.3), theirs.float() / 255, atol=1 / 255, rtol=0)
+    kbr = AugConfig(jitter=0, randaug=1.0, cutout=0)
+    assert kbr.randaug_policy == "kbr" and all(op[1] != "posterize" for s in range(50) for op in
+                                               photometric_plan(kbr, np.random.default_rng(s), (8, 8)))

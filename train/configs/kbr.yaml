@@ -21,6 +21,7 @@ aug:
   jitter: 0.5
   randaug: 0.0             # KBR has no RandAugment or CutOut (they are KBR++'s: kbr_pp.yaml)
   randaug_ops: 3
+  randaug_policy: kbr       # 3 of 7 ops each once, magnitude U(-1,1); authors: monodepth_benchmark's (9 ops, bin 9/31)
   cutout: 0.0
   araug: 0.7
   araug_scale: [0.5, 1.0]   # crop_min, crop_max (src/core/aspect_ratio.py), of the stored frame's sides
