@@ -40,6 +40,8 @@ BASE = {
                                        "file name starts with 'cribstv', else slowtv")], None),
     "wait": (Annotated[bool, Opt("--wait", help="when another kbr curate run holds ROOT/<dataset>, wait for it "
                                  "to end instead of exiting 2")], False),
+    "verbose": (Annotated[bool, Opt("--verbose", "-v", help="FFmpeg's and PySceneDetect's messages on stderr "
+                                    "(else PySceneDetect's go to ROOT/<dataset>/report/curate.log)")], False),
 }
 EXEC = {
     "executor": (Annotated[str, Opt("--executor", help="where per-video work runs: local (process pool, --jobs) "
@@ -79,8 +81,7 @@ FRAMES = {
 SHOTS = {
     "detector": (Annotated[str, Opt("--detector", help="CribsTV: adaptive or content")], "adaptive"),
     "threshold": (Annotated[float | None, Opt("--threshold", **bounds("--threshold"),
-                                              help="detector threshold (its default if unset)")],
-                  None),
+                                              help="detector threshold (its default if unset)")], None),
     "detect_width": (Annotated[int, Opt("--detect-width", **bounds("--detect-width"),
                                         help="detect on frames ~this wide")], 320),
     "shot_margin_s": (Annotated[float, Opt("--shot-margin-s", **bounds("--shot-margin-s"),
@@ -88,8 +89,7 @@ SHOTS = {
     "min_shot_s": (Annotated[float, Opt("--min-shot-s", **bounds("--min-shot-s"),
                                         help="shorter shots are rejected as short")], 1.0),
     "static_px": (Annotated[float, Opt("--static-px", **bounds("--static-px"),
-                                       help="static below this motion (px/0.1 s @320)")],
-                  0.3),
+                                       help="static below this motion (px/0.1 s @320)")], 0.3),
     "zoom_ratio": (Annotated[float, Opt("--zoom-ratio", **bounds("--zoom-ratio"),
                                         help="zoom above this zoom share")], 0.6),
     "blur_var": (Annotated[float, Opt("--blur-var", **bounds("--blur-var"),
@@ -279,7 +279,7 @@ def _config(manifest: Path, o: dict, rows=()):
             rejects=rejects if o["rejects"] or rejects.is_file() else None, shot_train_frac=o["shot_train_frac"],
             intrinsics=IntrinsicsParams(n_frames=o["colmap_frames"], min_frames=min(30, o["colmap_frames"])),
             keep_workspace=o["keep_workspace"], executor=o["executor"], ray=_ray_options(o),
-            worker_retries=o["worker_retries"], force=o["force"], wait=o["wait"])
+            worker_retries=o["worker_retries"], force=o["force"], wait=o["wait"], verbose=o["verbose"])
     except ConfigError as e:
         raise _fail(str(e)) from None
 

@@ -18,6 +18,7 @@ from kbr.curate.executor import EXECUTORS, RayOptions
 from kbr.curate.frames import FrameParams, params_options
 from kbr.curate.intrinsics.plan import IntrinsicsParams
 from kbr.curate.manifest import SAFE_NAME, ManifestRow
+from kbr.curate.runlog import LOG_NAME
 from kbr.curate.shots.detect import DETECTORS, DetectParams, ShotTask, Thresholds
 from kbr.curate.util import redact_url
 
@@ -147,6 +148,7 @@ class CurateConfig:
     ray: RayOptions = field(default_factory=RayOptions)
     force: bool = False  # frames made with other options may be deleted and re-extracted (else: refused)
     wait: bool = False  # another run holds the dataset's lock: wait for it (else: refused)
+    verbose: bool = False  # -v: the decoding libraries' messages on stderr too, not only in report/curate.log
 
     def __post_init__(self) -> None:
         """Check every value; the first problem raises `ConfigError`."""
@@ -240,7 +242,7 @@ class CurateConfig:
         """The shots-stage task of one downloaded row (`rec`: its download record)."""
         params = replace(self.detect, source_sha256=rec.get("sha256", ""))
         return ShotTask(row.video_id, self.videos_dir / rec["file"], self.data_dir / "scenes" / f"{row.video_id}.json",
-                        self.contact_dir / row.video_id, params)
+                        self.contact_dir / row.video_id, params, self.data_dir / "report" / LOG_NAME, self.verbose)
 
     def to_dict(self) -> dict:
         """The resolved settings as plain JSON types, with the command line that made them."""

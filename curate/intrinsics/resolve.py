@@ -15,11 +15,20 @@ CRIBS_K = (650.0, 650.0, 640.0, 360.0, 1280, 720)  # fx, fy, cx, cy at width, he
 
 
 def default_k(kind: str, width: int | None, height: int | None) -> tuple:
-    """(fx, fy, cx, cy, k_source) at the stored size: CribsTV's fixed camera, else unknown (nulls)."""
+    """(fx, fy, cx, cy, k_source) at the stored size: CribsTV's fixed camera, else unknown (nulls).
+
+    `CRIBS_K` is one camera with square pixels (fx = fy) at 1280x720, the size CribsTV was curated at (see
+    docs/curating.md, "CribsTV shots"). Footage of another shape is that camera seen at another size, not a
+    camera with stretched pixels: the focal length follows the longer side (a portrait 720x1280 clip gets
+    650 px, a 720x528 one 365.6 px for both fx and fy) and the principal point stays at the centre of the
+    frame. The stored frames have square pixels unless the source says otherwise, and the probe records no
+    sample aspect ratio, so fx = fy here.
+    """
     if kind != "cribstv" or not width or not height:
         return None, None, None, None, None
     fx, fy, cx, cy, w0, h0 = CRIBS_K
-    return fx * width / w0, fy * height / h0, cx * width / w0, cy * height / h0, "default"
+    scale = max(width, height) / max(w0, h0)
+    return fx * scale, fy * scale, cx * width / w0, cy * height / h0, "default"
 
 
 def camera(root: Path, dataset: str, kind: str, video_id: str, width: int | None, height: int | None) -> dict:

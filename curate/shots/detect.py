@@ -109,6 +109,8 @@ class ShotTask:
     out: Path  # <root>/<dataset>/scenes/<video_id>.json
     thumbs: Path  # <root>/<dataset>/report/contact/<video_id>/
     params: DetectParams
+    log: Path | None = None  # the run's log file: PySceneDetect's warnings (`curate.runlog`)
+    verbose: bool = False  # -v: the libraries' messages (FFmpeg's too) on stderr as well
 
 
 @dataclass(frozen=True)
@@ -128,7 +130,7 @@ def detect_cuts(path: Path, p: DetectParams) -> Detection:
     """Run PySceneDetect on `path` with a `StatsManager`, so the per-frame scores come back with the cuts."""
     from scenedetect import AdaptiveDetector, ContentDetector, SceneManager, StatsManager, open_video
 
-    video = open_video(str(path), backend="pyav")
+    video = open_video(str(path), backend="pyav", suppress_output=True)  # FFmpeg's printing: `curate.runlog`
     if p.detector not in DETECTORS:
         raise ValueError(f"unknown detector {p.detector!r} (adaptive or content)")
     cls, arg = (AdaptiveDetector, "adaptive_threshold") if p.detector == "adaptive" else (ContentDetector, "threshold")
@@ -313,6 +315,7 @@ def detect_video(task: ShotTask) -> StageResult:
 
     Also draws the score strip ``task.thumbs / "scores.png"`` for the contact sheet.
     """
+    from kbr.curate.runlog import library_log
     from kbr.curate.shots.contact import write_strip
     from kbr.curate.video import VideoError
 
@@ -322,7 +325,8 @@ def detect_video(task: ShotTask) -> StageResult:
         return {"video_id": task.video_id, "status": done["status"], "error": done["error"], "cached": True}
     result = {"video_id": task.video_id, "status": "ok", "error": None, "key": key, "params": asdict(task.params)}
     try:
-        found = detect_cuts(task.source, task.params)
+        with library_log(task.log, task.verbose):
+            found = detect_cuts(task.source, task.params)
         per = measure(task.source, found.shots, task.params, task.thumbs)
         result["duration_s"] = found.duration_s
         shots = [

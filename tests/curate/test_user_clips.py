@@ -1,0 +1,38 @@
+"""What a user sees curating their own clips: the libraries' warnings kept out of the progress (in the run's log
+file unless ``-v``), and the default CribsTV camera with square pixels for footage of any shape."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from kbr.curate.intrinsics.resolve import default_k
+from kbr.eval.synth.clips import remux, render_clip
+from tests.helpers import REPO, write_manifest
+
+
+@pytest.mark.parametrize("size, k", [((1280, 720), (650.0, 650.0, 640.0, 360.0)),
+                                     ((720, 528), (365.625, 365.625, 360.0, 264.0)),
+                                     ((720, 1280), (650.0, 650.0, 360.0, 640.0)),
+                                     ((640, 480), (325.0, 325.0, 320.0, 240.0))])
+def test_the_default_cribstv_camera_has_square_pixels(size, k):
+    assert default_k("cribstv", *size) == (*k, "default")
+    assert default_k("slowtv", *size) == (None,) * 5
+
+
+def test_library_warnings_go_to_the_log_unless_verbose(tmp_path):
+    """PySceneDetect's ``Timestamps went backwards`` (a B-frame clip remuxed with pts = dts) is in
+    report/curate.log, not on stderr; with -v it is on stderr too."""
+    clip = render_clip(tmp_path / "b.mp4", fps=25, duration_s=6, size=(320, 180), bframes=2, detail=True).path
+    broken = remux(clip, tmp_path / "broken.mp4", pts_from_dts=True)
+    manifest = write_manifest(tmp_path / "cribstv_own.csv", [{"video_id": "own", "path": str(broken),
+                                                             "category": "indoor"}])
+    for flags, root in (([], tmp_path / "quiet"), (["-v"], tmp_path / "loud")):
+        res = subprocess.run([sys.executable, "-m", "kbr.curate", "all", str(manifest), "--root", str(root),
+                              "--static-px", "0", *flags], cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert res.returncode in (0, 1) and "Traceback" not in res.stderr, res.stderr[-3000:]
+        log = (root / "cribstv_own" / "report" / "curate.log").read_text()
+        assert "Timestamps went backwards" in log, log
+        assert ("Timestamps went backwards" in res.stderr) == bool(flags), res.stderr[-3000:]
