@@ -18,23 +18,25 @@ def _val_steps(run: Path) -> list[tuple[int, float]]:
 
 
 def _best(run: Path) -> tuple[int, float, torch.Tensor]:
-    ck = torch.load(run / "best.pt", map_location="cpu", weights_only=True)
+    ck = load_checkpoint(run / "best.pt")
     return ck["step"], ck["score"], torch.cat([v.flatten().float() for v in ck["model"]["depth"].values()])
 
 
-@pytest.mark.parametrize("val", ["val frames", "no val frames"])
-def test_a_chunked_run_validates_and_keeps_best_where_the_straight_run_does(mini, tmp_path, val):
+# tiny_cfg: 4 steps an epoch, so the schedule validates at steps 4, 8, 12, ...; 10 and 2 are no validation points
+@pytest.mark.parametrize(("val", "first", "stop"), [("val frames", 10, 20), ("no val frames", 2, 6)])
+def test_a_chunked_run_validates_and_keeps_best_where_the_straight_run_does(mini, tmp_path, val, first, stop):
     data = mini if val == "val frames" else make_dataset(tmp_path, "noval", val_last=0, gap=0)
-    cfg = tiny_cfg()  # 4 steps an epoch: the schedule validates at steps 4, 8, ...
-    fit(cfg, [data], tmp_path / "straight", device="cpu", max_steps=6, progress=False)
-    first = fit(cfg, [data], tmp_path / "chunked", device="cpu", max_steps=2, progress=False)
-    assert first["steps"] == 2 and not (tmp_path / "chunked" / "best.pt").exists()  # step 2 is no validation point
-    fit(cfg, [data], tmp_path / "chunked", device="cpu", max_steps=6, progress=False)
+    cfg = tiny_cfg()
+    fit(cfg, [data], tmp_path / "straight", device="cpu", max_steps=stop, progress=False)
+    fit(cfg, [data], tmp_path / "chunked", device="cpu", max_steps=first, progress=False)
+    chunk = _val_steps(tmp_path / "chunked")
+    assert [s for s, _ in chunk] == list(range(4, first + 1, 4))  # no validation at the stop: last.pt only
+    assert (tmp_path / "chunked" / "best.pt").exists() == (first >= 4)
+    fit(cfg, [data], tmp_path / "chunked", device="cpu", max_steps=stop, progress=False)
     straight, chunked = _val_steps(tmp_path / "straight"), _val_steps(tmp_path / "chunked")
-    assert [s for s, _ in straight] == [4]  # --max-steps 6 stops mid-epoch: last.pt only
+    assert [s for s, _ in straight] == list(range(4, stop + 1, 4))
     assert chunked == straight  # the same points and the same scores (the epoch's mean train loss without val)
     a, b = _best(tmp_path / "straight"), _best(tmp_path / "chunked")
-    assert a[:2] == b[:2] and a[0] == 4
+    assert a[:2] == b[:2]
     torch.testing.assert_close(a[2], b[2], rtol=0, atol=0)
-    last = load_checkpoint(tmp_path / "chunked" / "last.pt")
-    assert last["step"] == 6
+    assert load_checkpoint(tmp_path / "chunked" / "last.pt")["step"] == stop
