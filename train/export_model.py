@@ -161,7 +161,8 @@ def export_model(ckpt: str | Path, out: str | Path | None = None, fmt: str = "to
 
     Raises:
         ExportError: no such checkpoint or not one, an existing file without ``force``, ``--out`` the checkpoint,
-            an unknown format, ONNX without its exporter, or an export that differs from the checkpoint's net.
+            an unknown format, ONNX without its exporter, a net the tracer or exporter refuses, or an export that
+            differs from the checkpoint's net.
     """
     if fmt not in FORMATS:
         raise ExportError(f"--format {fmt}: choose {' or '.join(FORMATS)}")
@@ -177,13 +178,19 @@ def export_model(ckpt: str | Path, out: str | Path | None = None, fmt: str = "to
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".tmp-{os.getpid()}-{out.name}")
     try:
-        if fmt == "torchscript":
-            traced = _trace(model, x)
-            with torch.no_grad():
-                got = traced(x)
-        else:
-            _onnx(model, x, tmp)
-            got = _onnx_check(tmp, x)
+        try:
+            if fmt == "torchscript":
+                traced = _trace(model, x)
+                with torch.no_grad():
+                    got = traced(x)
+            else:
+                _onnx(model, x, tmp)
+                got = _onnx_check(tmp, x)
+        except ExportError:
+            raise
+        except Exception as e:  # the tracer or exporter refused the net: one line, not its traceback
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise ExportError(f"{ckpt}: the {fmt} export failed at {size[0]}x{size[1]} ({first})") from None
         diff = float((got - want).abs().max()) if got is not None else None
         if diff is not None and not diff <= TOLERANCE:
             raise ExportError(f"{ckpt}: the exported model differs from the checkpoint's net by {diff:.3g} at "

@@ -110,7 +110,7 @@ def test_export_never_overwrites_a_file_without_force(best, mini, tmp_path):
                    "or export again with --size 48x64"), msg
 
 
-def test_export_of_something_else_is_one_line(best, tmp_path):
+def test_export_of_something_else_is_one_line(best, tmp_path, monkeypatch):
     (tmp_path / "notes.pt").write_text("hello")
     msg = _one_error_line(_kbr("train", "export", tmp_path / "notes.pt", "--out", tmp_path / "m.pt"))
     assert msg.startswith(f"error: {tmp_path / 'notes.pt'}: ") and "checkpoint" in msg
@@ -120,6 +120,15 @@ def test_export_of_something_else_is_one_line(best, tmp_path):
     assert msg == "error: --size '48': expected HxW, e.g. 384x640"
     msg = _one_error_line(_kbr("train", "export", best, "--format", "tflite", "--out", tmp_path / "m.pt"))
     assert msg == "error: --format tflite: choose torchscript or onnx"
+    from kbr.train import export_model
+
+    def refuse(model, x):
+        raise RuntimeError("Tracer cannot infer type of output\nmore lines")
+
+    monkeypatch.setattr(export_model, "_trace", refuse)  # a net the tracer refuses: one line, nothing written
+    msg = _one_error_line(_kbr("train", "export", best, "--out", tmp_path / "m.pt"))
+    assert msg == (f"error: {best}: the torchscript export failed at 48x64 (Tracer cannot infer type of output)")
+    assert not (tmp_path / "m.pt").exists() and not (tmp_path / "m.pt.json").exists()
 
 
 def test_onnx_equals_the_checkpoint(best, mini, tmp_path):
