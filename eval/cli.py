@@ -64,8 +64,9 @@ def predict_cmd(
                                            "NPZ holding 'images'")],
     out: Out = Path("preds.npz"),
     size: Size = None,
-    viz: Annotated[Path | None, typer.Option("--viz", help="write input | colourised disparity | colour bar PNGs "
-                                             "here; each image on its own 5th-95th percentile")] = None,
+    viz: Annotated[Path | None, typer.Option("--viz", help="write labelled PNGs here: input | disparity | colour "
+                                             "bar, each on its own 5th-95th percentile; on a targets NPZ input | "
+                                             "aligned prediction | ground truth | bar | AbsRel error | bar")] = None,
     viz_range: Annotated[str | None, typer.Option("--viz-range", metavar="LO:HI", help="one fixed disparity range "
                                                   "for every --viz image, e.g. 0:0.5")] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 8,

@@ -105,11 +105,13 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
             to the size they were trained at (``data.size``); a model of ``kbr train export`` takes every image at
             the input size it records (``eval.sizes.export_record``). Mixed sizes are saved padded with ``shape``
             (``eval.predict.save_preds``); ``size`` in the NPZ is (2,) or, mixed, (N, 2).
-        viz: if given, write input | colourised disparity | colour bar PNGs into this folder.
+        viz: if given, write a labelled panel PNG per image into this folder (``eval.panel.write_panels``): input |
+            prediction | colour bar, and for a targets NPZ input | aligned prediction | ground truth | bar | AbsRel
+            error | bar.
         batch_size: images per forward pass.
         device: ``auto`` (a GPU when there is one), ``cpu`` or ``cuda[:N]``.
         viz_range: a fixed disparity range (lo, hi) for every visualisation (default: each image's 5th-95th
-            percentile, ``eval.viz``).
+            percentile, ``eval.viz``); with ground truth in 1/m.
 
     Returns:
         The predictions path (``out``).
@@ -119,7 +121,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         ValueError: an input that is neither a folder nor a targets NPZ with images, or a ``size`` other than the one
             an exported model was traced at.
     """
-    from kbr.eval.predict import load_model, predict, save_preds, write_viz
+    from kbr.eval.panel import write_panels
+    from kbr.eval.predict import load_model, predict, save_preds
     from kbr.eval.sizes import default_sizes, export_record, trained_size
 
     device = resolve_device(device)
@@ -146,8 +149,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
     uniform = len(set(sizes)) == 1
     save_preds(out, pred, size=np.asarray(sizes[0] if uniform else sizes, dtype=np.int32))
     if viz is not None:
-        write_viz(viz, sources, pred, names, vmin=viz_range[0] if viz_range else None,
-                  vmax=viz_range[1] if viz_range else None)
+        write_panels(viz, sources, pred, names, depths=targets, vmin=viz_range[0] if viz_range else None,
+                     vmax=viz_range[1] if viz_range else None)
     return out
 
 

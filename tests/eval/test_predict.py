@@ -184,3 +184,22 @@ def test_predict_viz_range_option(tmp_path, tiny_model, scene_dir):
     assert len(list((tmp_path / "viz").glob("*.png"))) == 4
     res = CliRunner().invoke(app, [*args, "--viz-range", "0.5:0"])
     assert res.exit_code == 2 and "HI must exceed LO" in res.output
+
+
+def test_predict_viz_on_targets_draws_panels_with_the_ground_truth(tmp_path, tiny_model, scene, scene_dir):
+    from PIL import Image
+    from typer.testing import CliRunner
+
+    from kbr.cli import app
+    from kbr.eval.targets import save_targets
+
+    _, depth, K = scene
+    targets = save_targets(tmp_path / "scene.npz", depth, K, images=scene_dir[1], cloud=False)
+    res = CliRunner().invoke(app, ["eval", "predict", str(tiny_model), str(targets), "--out", str(tmp_path / "p.npz"),
+                                   "--size", "32x64", "--viz", str(tmp_path / "viz")])
+    assert res.exit_code == 0, res.output
+    pngs = sorted((tmp_path / "viz").glob("*.png"))
+    assert len(pngs) == 4
+    h, w = depth.shape[1:]
+    with Image.open(pngs[0]) as im:  # input | prediction | ground truth | bar | error | bar, under a label strip
+        assert im.size == (4 * w + 2 * 64, h + 16)
