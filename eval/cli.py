@@ -244,10 +244,7 @@ def convert_cmd(
         options["images"] = str(images)
     try:
         n = convert(dataset, src, out, protocol=protocol, **options)
-    except MissingDataset as e:
-        typer.echo(f"skipped {dataset}: {e}", err=True)
-        raise typer.Exit(2) from None
-    except (TypeError, ValueError) as e:
+    except (MissingDataset, TypeError, ValueError) as e:
         raise _fail(f"{dataset}: {e}") from None
     typer.echo(f"{out}: {n} {dataset} items (protocol {protocol})")
 
@@ -261,7 +258,12 @@ def suite_cmd(
     device: Annotated[str, typer.Option("--device", help="auto (a GPU when there is one), cpu or cuda[:N]")] = "auto",
     protocol: Protocol = DEFAULT_PROTOCOL,
 ) -> None:
-    """Predict -> score for every targets NPZ in TARGETS_DIR into OUT/<dataset>.json (tables: `kbr eval table`)."""
+    """Predict -> score for every targets NPZ in TARGETS_DIR into OUT/<dataset>.json (tables: `kbr eval table`).
+
+    A dataset that fails is skipped with its reason; a model that cannot be loaded, or no dataset scored, is an error
+    (exit 2).
+    """
+    from kbr.eval.predict import ModelLoadError
     from kbr.eval.protocol import check_protocol
     from kbr.eval.score import EvalWarning
 
@@ -273,13 +275,23 @@ def suite_cmd(
     found = sorted(p for p in targets_dir.glob("*.npz")) if targets_dir.is_dir() else []
     if not found:
         raise _fail(f"{targets_dir}: no targets NPZs (convert some with 'kbr eval convert')")
+    skipped = []
     for t in found:
         try:
             preds = run_predict(ckpt, t, out / "preds" / t.name, device=device)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", EvalWarning)
                 result = run_score(preds, t, out / f"{t.stem}.json", align=align, model=out.name, protocol=protocol)
+        except ModelLoadError as e:  # the same for every dataset: stop at once
+            raise _fail(str(e)) from None
         except (FileNotFoundError, ValueError) as e:
             typer.echo(f"skipped {t.name}: {e}", err=True)
+            skipped.append(t.name)
             continue
         typer.echo(_summary(result))
+    if len(skipped) == len(found):
+        raise _fail(f"{targets_dir}: no dataset could be scored ({len(found)} of {len(found)} skipped); no metrics "
+                    f"JSON written to {out}")
+    if skipped:
+        typer.echo(f"warning: {len(skipped)} of {len(found)} datasets skipped ({', '.join(skipped)}): no metrics JSON "
+                   "for them", err=True)

@@ -50,6 +50,10 @@ class Loader:
 LOADERS: list[Loader] = []
 
 
+class ModelLoadError(ValueError):
+    """A model file that no loader recognises, or that its loader cannot read (a corrupt or truncated file)."""
+
+
 def register_loader(name: str, detect: Callable[[Path], bool], load: Callable[[Path, str], Callable],
                     first: bool = True) -> None:
     """Register a checkpoint loader.
@@ -142,16 +146,30 @@ def load_model(path: Path, device: str = "cpu") -> Callable:
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: no loader recognises it.
+        ModelLoadError: no loader recognises it, or the one that does cannot read it (one line naming the file).
     """
+    import pickle
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
     _register_train_loader()
     for loader in LOADERS:
         if loader.detect(path):
-            return loader.load(path, device)
-    raise ValueError(f"{path}: not a checkpoint any loader knows ({', '.join(x.name for x in LOADERS)})")
+            try:
+                return loader.load(path, device)
+            except ModelLoadError:
+                raise
+            except ValueError as e:  # the loaders' own one-line errors
+                raise ModelLoadError(str(e)) from None
+            except (RuntimeError, OSError, EOFError, KeyError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
+                raise ModelLoadError(f"{path}: a corrupt {loader.name} model ({_first_line(e)})") from None
+    raise ModelLoadError(f"{path}: not a checkpoint any loader knows ({', '.join(x.name for x in LOADERS)})")
+
+
+def _first_line(e: BaseException) -> str:
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    return lines[0] if lines else type(e).__name__
 
 
 def list_images(folder: Path) -> list[Path]:

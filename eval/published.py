@@ -78,7 +78,9 @@ def load_yaml(path: Path):
     except ImportError:
         raise ValueError(f"{path}: reading the published results needs PyYAML (pip install pyyaml)") from None
     try:
-        return yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start})") from None
     except yaml.YAMLError as e:
         raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
 

@@ -208,7 +208,8 @@ def promote_K(K: np.ndarray, n: int, name: str = "targets") -> np.ndarray:
         (n, 4, 4) float32, ``K[:, 3, 3] = 1`` where it was 3x3.
 
     Raises:
-        ValueError: any other shape (one line naming ``name`` and the field ``K``).
+        ValueError: any other shape, or a focal length that is not positive and finite (an all-zero K): one line
+            naming ``name``, the field ``K`` and the first such item.
     """
     from kbr.eval.geometry import pad_K
 
@@ -218,6 +219,12 @@ def promote_K(K: np.ndarray, n: int, name: str = "targets") -> np.ndarray:
     if K.ndim != 3 or len(K) != n or K.shape[1:] not in ((3, 3), (4, 4)):
         raise ValueError(f"{name}: field 'K' must be (N, 3, 3), (N, 4, 4), (3, 3) or (4, 4) with N = {n} "
                          f"depth maps, got {K.shape}")
+    fx, fy = K[:, 0, 0].astype(np.float64), K[:, 1, 1].astype(np.float64)
+    bad = np.flatnonzero(~(np.isfinite(fx) & np.isfinite(fy) & (fx > 0) & (fy > 0)))
+    if len(bad):
+        i = int(bad[0])
+        raise ValueError(f"{name}: field 'K' of item {i} has focal lengths fx={fx[i]:g}, fy={fy[i]:g}: they must be "
+                         f"positive and finite ({len(bad)} of {n} items)")
     return pad_K(K.astype(np.float32))
 
 

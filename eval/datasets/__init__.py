@@ -80,7 +80,8 @@ def read_png_depth(path: Path, scale: float) -> np.ndarray:
     """A 16-bit PNG depth map divided by ``scale`` (KITTI: 256, TUM: 5000); 0 stays invalid.
 
     Raises:
-        ValueError: the file is not a readable image, or not an integer one (one line naming the file).
+        ValueError: the file is not a readable image, has colour channels, or is not an integer one (one line naming
+            the file).
     """
     from PIL import Image
 
@@ -89,6 +90,9 @@ def read_png_depth(path: Path, scale: float) -> np.ndarray:
             raw = np.asarray(im)
     except (OSError, ValueError) as e:  # PIL's UnidentifiedImageError is an OSError
         raise ValueError(f"{path}: not a readable depth PNG ({_first_line(e)})") from None
+    if raw.ndim != 2:
+        raise ValueError(f"{path}: a {raw.shape[2] if raw.ndim == 3 else raw.ndim}-channel (colour) PNG, not a depth "
+                         "map: expected one 16-bit channel")
     if raw.dtype not in (np.uint16, np.int32, np.uint8, np.int16):
         raise ValueError(f"{path}: expected an integer depth PNG, got {raw.dtype}")
     return raw.astype(np.float32) / scale
@@ -112,10 +116,20 @@ def read_npy(path: Path, key: str | None = None) -> np.ndarray:
     """An array from a ``.npy`` file, or array ``key`` of a ``.npz`` file (pickles are refused).
 
     Raises:
-        ValueError: the file is not a readable NumPy file, or lacks ``key`` (one line naming the file).
+        ValueError: the file is not a readable NumPy file (text, a pickle, a truncated file), or lacks ``key`` (one
+            line naming the file).
     """
     import zipfile
 
+    try:
+        with open(path, "rb") as f:
+            head = f.read(6)
+    except OSError as e:
+        raise ValueError(f"{path}: not a readable NumPy file ({_first_line(e)})") from None
+    if not head.startswith((b"\x93NUMPY", b"PK")):
+        what = "a pickle, refused (it could run code when opened)" if head[:1] == b"\x80" else (
+            "empty" if not head else "no .npy or .npz header: text or another format")
+        raise ValueError(f"{path}: not a NumPy file ({what})")
     try:
         data = np.load(path, allow_pickle=False)
         if not isinstance(data, np.lib.npyio.NpzFile):
@@ -126,6 +140,13 @@ def read_npy(path: Path, key: str | None = None) -> np.ndarray:
             return np.asarray(data[key])
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ValueError(f"{path}: not a readable NumPy file ({_first_line(e)})") from None
+
+
+def require_depth(depth: np.ndarray, path: Path, why: str = "every value is NaN, inf, zero or negative") -> np.ndarray:
+    """``depth`` if it holds a valid (finite, positive) value, else a ``ValueError`` naming ``path`` and ``why``."""
+    if not (np.isfinite(depth) & (depth > 0)).any():
+        raise ValueError(f"{path}: no valid depth ({why})")
+    return depth
 
 
 def _first_line(e: BaseException) -> str:

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kbr.eval.datasets import MissingDataset, require
+from kbr.eval.datasets import MissingDataset, require, require_depth
 from kbr.eval.datasets.kitti import calib_dtype, camera_K, find_split, read_calib, read_split
 from kbr.eval.targets import save_targets
 
@@ -48,9 +48,11 @@ def read_velodyne(path: Path) -> np.ndarray:
     """(N, 4) float32 ``x, y, z, reflectance`` of a KITTI velodyne ``.bin``.
 
     Raises:
-        ValueError: the file's size is not a whole number of points (one line naming the file).
+        ValueError: the file is empty, or its size is not a whole number of points (one line naming the file).
     """
     raw = np.fromfile(path, dtype=np.float32)
+    if raw.size == 0:
+        raise ValueError(f"{path}: an empty KITTI velodyne scan (0 bytes)")
     if raw.size % 4:
         raise ValueError(f"{path}: not a KITTI velodyne scan ({Path(path).stat().st_size} bytes is not a whole "
                          "number of float32 (x, y, z, reflectance) points)")
@@ -178,7 +180,8 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
         image = require(src / seq / cam / "data" / f"{frame}.png", "KITTI image")
         scan = require(src / seq / "velodyne_points" / "data" / f"{frame}.bin", "KITTI velodyne scan")
         P = velo_to_image(cam2cam, velo2cam, cam, f"{src / date}/calib_*_to_cam.txt")
-        depths.append(project_velodyne(read_velodyne(scan), P, _image_hw(image), protocol))
+        depths.append(require_depth(project_velodyne(read_velodyne(scan), P, _image_hw(image), protocol), scan,
+                                    "no return of this scan lands in the image in front of the camera"))
         Ks.append(camera_K(cam2cam, cam, protocol, str(src / date / "calib_cam_to_cam.txt")))
         images.append(image)
     if not depths:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kbr.eval.datasets import MissingDataset, apply_limit, read_lines, read_npy, require
+from kbr.eval.datasets import MissingDataset, apply_limit, read_lines, read_npy, require, require_depth
 from kbr.eval.geometry import intrinsics, resize_K
 from kbr.eval.targets import save_targets
 
@@ -68,7 +68,7 @@ def convert(src: Path, out: Path, split: Path | None = None, limit: int | None =
         if not dfile.is_file():
             raise MissingDataset(f"SYNS-Patches depth not found: {dfile} (the test split's depth is withheld; "
                                  "score it on the challenge server, or use --opt mode=val)")
-        depth = read_npy(dfile).astype(np.float32).squeeze()
+        depth = require_depth(read_npy(dfile).astype(np.float32).squeeze(), dfile)
         efile = src / seq / "edges" / name
         if efile.is_file():
             from PIL import Image

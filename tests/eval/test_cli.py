@@ -93,7 +93,7 @@ def test_cli_errors(tmp_path, targets):
     code, out = kbr("eval", "predict", tmp_path / "p.npz", targets, "--size", "big")
     assert code == 2 and "HxW" in out
     code, out = kbr("eval", "convert", "sintel", tmp_path, "--out", tmp_path / "s.npz")
-    assert code == 2 and "skipped sintel" in out
+    assert code == 2 and "error: sintel: " in out and "skipped" not in out
     code, out = kbr("eval", "convert", "sintel", tmp_path, "--opt", "novalue")
     assert code == 2 and "KEY=VALUE" in out
     code, out = kbr("eval", "table", tmp_path, "--ref", "x", "--out", tmp_path / "t")

@@ -89,3 +89,114 @@ def test_a_corrupt_depth_npy_is_named(tmp_path):
     bad = scan / "00019_00183_indoors_000_010_depth.npy"
     bad.write_bytes(b"\x93NUMPY broken")
     one_line_error(*kbr("eval", "convert", "diode_indoors", tmp_path / "diode", "--out", tmp_path / "x.npz"), bad)
+
+
+@pytest.fixture()
+def corrupt_model(tmp_path, tiny_model):
+    """The tiny TorchScript model with its pickled module replaced by garbage: a zip that looks like TorchScript."""
+    import zipfile
+
+    bad = tmp_path / "corrupt.pt"
+    with zipfile.ZipFile(tiny_model) as z, zipfile.ZipFile(bad, "w") as out:
+        for info in z.infolist():
+            out.writestr(info, b"garbage(((" if info.filename.endswith("/data.pkl") else z.read(info))
+    return bad
+
+
+def test_a_corrupt_torchscript_model_is_named(tmp_path, corrupt_model, scene_dir, scene):
+    one_line_error(*kbr("eval", "predict", corrupt_model, scene_dir[0], "--out", tmp_path / "p.npz"), corrupt_model,
+                   "a corrupt torchscript model")
+    _, depth, K = scene
+    save_targets(tmp_path / "t" / "a.npz", depth, K, images=scene_dir[1], cloud=False)
+    save_targets(tmp_path / "t" / "b.npz", depth, K, images=scene_dir[1], cloud=False)
+    code, out = kbr("eval", "suite", corrupt_model, tmp_path / "t", "--out", tmp_path / "res")
+    one_line_error(code, out, corrupt_model, "a corrupt torchscript model")  # once, not once per dataset
+
+
+def test_a_suite_where_every_dataset_fails_is_an_error(tmp_path, tiny_model, scene):
+    _, depth, K = scene
+    for name in ("a", "b"):
+        save_targets(tmp_path / "t" / f"{name}.npz", depth, K, cloud=False)  # no images to predict on
+    code, out = kbr("eval", "suite", tiny_model, tmp_path / "t", "--out", tmp_path / "res")
+    assert code == 2 and "Traceback" not in out, out
+    assert out.count("skipped ") == 2 and "holds no 'images'" in out
+    assert f"error: {tmp_path / 't'}: no dataset could be scored (2 of 2 skipped); no metrics JSON written" in out
+    assert not list(tmp_path.glob("res/*.json"))
+
+
+def test_an_empty_velodyne_scan_is_named(tmp_path):
+    from tests.eval.test_kitti import DATE, DRIVE, FRAME, write_raw
+
+    src = tmp_path / "kitti_raw"
+    write_raw(src)
+    scan = src / DATE / DRIVE / "velodyne_points" / "data" / f"{FRAME:010d}.bin"
+    scan.write_bytes(b"")
+    one_line_error(*kbr("eval", "convert", "kitti_eigen", src, "--out", tmp_path / "x.npz"), scan, "empty")
+    write_raw(src, points=[(6, 6, -4.0)])  # one point, behind the velodyne: nothing lands in the image
+    one_line_error(*kbr("eval", "convert", "kitti_eigen", src, "--out", tmp_path / "x.npz"), scan, "no valid depth")
+    assert not (tmp_path / "x.npz").exists()
+
+
+def _syns(tmp_path, depth):
+    from tests.helpers import write_rgb
+
+    src = tmp_path / "syns"
+    (src / "splits").mkdir(parents=True)
+    (src / "splits" / "val_files.txt").write_text("01 00.png\n")
+    write_rgb(src / "01" / "images" / "00.png", (6, 8))
+    (src / "01" / "depths").mkdir(parents=True)
+    npy = src / "01" / "depths" / "00.npy"
+    if isinstance(depth, bytes):
+        npy.write_bytes(depth)
+    else:
+        np.save(npy, depth)
+    return src, npy
+
+
+def test_an_all_nan_syns_depth_is_named(tmp_path):
+    src, npy = _syns(tmp_path, np.full((6, 8), np.nan, np.float32))
+    one_line_error(*kbr("eval", "convert", "syns_val", src, "--out", tmp_path / "x.npz"), npy, "no valid depth")
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_a_text_file_named_npy_is_named_for_what_it_is(tmp_path):
+    src, npy = _syns(tmp_path, b"1.0 2.0 3.0\n4.0 5.0 6.0\n")
+    code, out = kbr("eval", "convert", "syns_val", src, "--out", tmp_path / "x.npz")
+    one_line_error(code, out, npy, "not a NumPy file (no .npy or .npz header")
+    assert "pickled" not in out
+
+
+def test_an_rgb_ground_truth_png_is_named(tmp_path):
+    from PIL import Image
+
+    from tests.eval.test_kitti import DRIVE, FRAME, write_raw
+
+    src = tmp_path / "kitti_raw"
+    split = write_raw(src)
+    png = src / "train" / DRIVE / "proj_depth" / "groundtruth" / "image_02" / f"{FRAME:010d}.png"
+    png.parent.mkdir(parents=True)
+    Image.fromarray(np.full((20, 40, 3), 90, np.uint8)).save(png)
+    code, out = kbr("eval", "convert", "kitti_eigen_benchmark", src, "--split", split, "--out", tmp_path / "b.npz")
+    one_line_error(code, out, png, "3-channel (colour) PNG, not a depth map")
+    assert "broadcast" not in out
+
+
+def test_a_non_utf8_results_yaml_is_named(tmp_path):
+    yaml = tmp_path / "base" / "0" / "results" / "nyud_last_lsqr.yaml"
+    yaml.parent.mkdir(parents=True)
+    yaml.write_bytes("AbsRel: 11.5\nnote: caf\xe9\n".encode("latin-1"))
+    code, out = kbr("eval", "table", tmp_path / "base", "--ref", "base", "--out", tmp_path / "tables")
+    one_line_error(code, out, yaml, "not UTF-8 text (byte 0xe9")
+
+
+def test_an_all_zero_K_is_named(tmp_path, scene, scene_dir):
+    _, depth, K = scene
+    targets = tmp_path / "zero.npz"
+    save_targets(targets, depth, K, images=scene_dir[1])
+    with np.load(targets) as z:
+        np.savez(targets, **{**dict(z), "K": np.zeros_like(z["K"])})
+    preds = save_preds(tmp_path / "p.npz", 1.0 / depth)
+    one_line_error(*kbr("eval", "score", preds, targets, "--out", tmp_path / "m.json"), targets,
+                   "field 'K' of item 0 has focal lengths fx=0, fy=0: they must be positive and finite (4 of 4")
+    with pytest.raises(ValueError, match="field 'K' of item 0"):
+        save_targets(tmp_path / "x.npz", depth, np.zeros_like(K))
