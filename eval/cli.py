@@ -71,22 +71,45 @@ def predict_cmd(
                                                   "for every --viz image, e.g. 0:0.5")] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 8,
     device: Annotated[str, typer.Option("--device", help="auto (a GPU when there is one), cpu or cuda[:N]")] = "auto",
+    depth_out: Annotated[Path | None, typer.Option("--depth-out", help="also write one file per image here, named "
+                                                   "after the image (sub-folders kept), at the image's own size: "
+                                                   "the disparity upsampled as the authors' quickstart does "
+                                                   "(bilinear, align_corners=False)")] = None,
+    depth_format: Annotated[str | None, typer.Option("--depth-format", help="png16 (uint16 = value x --png-scale, 0 "
+                                                     "= none; default) | npy (float32) | both")] = None,
+    what: Annotated[str | None, typer.Option("--what", help="depth (1 / disparity; default) | disparity; up to "
+                                             "scale either way (monocular)")] = None,
+    png_scale: Annotated[float | None, typer.Option("--png-scale", help="the 16-bit PNG's scale: value = png / "
+                                                    "scale (default 256, as KITTI: depth to 256 in 1/256 steps)")]
+    = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite --depth-out files that exist (else refused, "
+                                        "nothing written)")] = False,
 ) -> None:
     """Predict depth for a folder of images (or a targets NPZ's images): writes OUT with 'pred' (N, h, w).
 
-    'pred' is the model's scaled disparity at the network input size; `kbr eval score` resizes and aligns it.
-    """
+    'pred' is the model's scaled disparity at the network input size; `kbr eval score` resizes and aligns it. OUT also holds each image's name ('names') and the checkpoint ('ckpt', 'ckpt_sha256'). --depth-out DIR writes each image's depth at its own size (docs/evaluation.md).
+    """  # noqa: E501 (one line: rich rewraps a docstring's lines but keeps its breaks)
+    if depth_out is None:
+        given = [f for f, v in (("--depth-format", depth_format), ("--what", what), ("--png-scale", png_scale),
+                                ("--force", force or None)) if v is not None]
+        if given:
+            raise _fail(f"{given[0]}: needs --depth-out DIR")
     try:
-        run_predict(ckpt, input_, out, _parse_size(size), viz, batch_size, device, _parse_range(viz_range))
+        run_predict(ckpt, input_, out, _parse_size(size), viz, batch_size, device, _parse_range(viz_range),
+                    depth_out=depth_out, depth_format=depth_format or "png16", what=what or "depth",
+                    png_scale=256.0 if png_scale is None else png_scale, force=force)
     except (FileNotFoundError, ValueError) as e:
         raise _fail(str(e)) from None
     import numpy as np
 
     with np.load(out) as z:
         sizes = sorted({tuple(x) for x in z["shape"].tolist()}) if "shape" in z.files else []
+        n = len(z["pred"])
     mixed = (f" at {len(sizes)} sizes ({', '.join(f'{h}x{w}' for h, w in sizes)}: zero-padded, each true size in "
              "'shape')") if sizes else ""
-    typer.echo(f"{out}: predictions written{mixed}" + (f"; visualisations in {viz}" if viz else ""))
+    takeaway = (f"; {n} {what or 'depth'} maps ({depth_format or 'png16'}) at the images' own sizes in {depth_out}"
+                if depth_out else "")
+    typer.echo(f"{out}: predictions written{mixed}" + (f"; visualisations in {viz}" if viz else "") + takeaway)
 
 
 def _summary(result: dict) -> str:
@@ -119,7 +142,8 @@ def score_cmd(
     chamfer: Annotated[bool, typer.Option("--chamfer/--no-chamfer", help="the exact chamfer distance; it needs "
                                           "the distance of every point, so --no-chamfer is much faster on poor "
                                           "predictions (the F-Scores are the same)")] = True,
-    model: Annotated[str | None, typer.Option("--model", help="model name stored in the JSON")] = None,
+    model: Annotated[str | None, typer.Option("--model", help="model name stored in the JSON (default: the "
+                                              "checkpoint path the predictions NPZ records)")] = None,
     jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="worker processes")] = 1,
     protocol: Protocol = DEFAULT_PROTOCOL,
     fallback: Annotated[str, typer.Option("--fallback", help="a degenerate fit: zero (scale = shift = 0, as the "

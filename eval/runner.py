@@ -57,18 +57,27 @@ def _progress(total: int, desc: str, unit: str = "images"):
 
 
 def _inputs(input_: Path):
-    """(sources, names, targets or None) for a folder of images or a targets NPZ."""
+    """(sources, viz names, targets or None, image names) for a folder of images or a targets NPZ.
+
+    The image names, stored in the predictions NPZ as ``names``, are what identifies each image to a user: a folder's
+    file names (relative to it), a targets NPZ's image paths as it lists them (relative to its folder, or absolute),
+    or ``00000``, ``00001``, ... for a targets NPZ holding pixels.
+    """
     from kbr.eval.predict import list_images
     from kbr.eval.targets import load_targets
 
     if input_.is_dir():
         files = list_images(input_)
-        return files, [p.stem for p in files], None
+        return files, [p.stem for p in files], None, [p.name for p in files]
     if input_.suffix == ".npz":
         t = load_targets(input_)
         if t.images is None:
             raise ValueError(f"{input_}: this targets NPZ holds no 'images' to predict on")
-        return t.images, [f"{i:05d}" for i in range(len(t.images))], t
+        numbered = [f"{i:05d}" for i in range(len(t.images))]
+        with np.load(input_, allow_pickle=False) as z:  # the paths as the NPZ lists them, before load_targets joins
+            listed = z["images"]
+            names = [str(x) for x in listed.tolist()] if listed.dtype.kind == "U" else numbered
+        return t.images, numbered, t, names
     raise ValueError(f"{input_}: INPUT must be a folder of images or a targets .npz")
 
 
@@ -90,7 +99,9 @@ def resolve_device(device: str) -> str:
 
 
 def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | None = None, viz: Path | None = None,
-                batch_size: int = 8, device: str = "auto", viz_range: tuple[float, float] | None = None) -> Path:
+                batch_size: int = 8, device: str = "auto", viz_range: tuple[float, float] | None = None,
+                depth_out: Path | None = None, depth_format: str = "png16", what: str = "depth",
+                png_scale: float = 256.0, force: bool = False) -> Path:
     """Library form of ``kbr eval predict``: predict scaled disparity for every input image and save it.
 
     Args:
@@ -112,21 +123,55 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         device: ``auto`` (a GPU when there is one), ``cpu`` or ``cuda[:N]``.
         viz_range: a fixed disparity range (lo, hi) for every visualisation (default: each image's 5th-95th
             percentile, ``eval.viz``); with ground truth in 1/m.
+        depth_out: if given, one file per image in this folder, named after the image (``<stem>.png``/``.npy``,
+            sub-folders kept: ``eval.predict.takeaway_stems``), at the image's own size: the disparity upsampled as
+            the authors' quickstart does (``eval.predict.write_takeaway``).
+        depth_format: ``png16`` (uint16 ``value * png_scale``), ``npy`` (float32) or ``both``.
+        what: ``depth`` (``1 / disparity``) or ``disparity``, both up to scale.
+        png_scale: the 16-bit PNG's scale (256, as KITTI's).
+        force: overwrite existing ``depth_out`` files; without it an existing one is refused before the model runs.
+
+    The NPZ holds ``pred``, ``size`` (and ``shape`` when mixed) and the provenance: ``names`` (N,) str (``_inputs``),
+    ``ckpt`` (the model's absolute path) and ``ckpt_sha256``.
 
     Returns:
         The predictions path (``out``).
 
     Raises:
         FileNotFoundError: a missing model or input.
-        ValueError: an input that is neither a folder nor a targets NPZ with images, or a ``size`` other than the one
-            an exported model was traced at.
+        ValueError: an input that is neither a folder nor a targets NPZ with images, a ``size`` other than the one
+            an exported model was traced at, a bad ``depth_*`` option, or a ``depth_out`` file that exists already
+            (without ``force``; nothing is written then).
     """
     from kbr.eval.panel import write_panels
-    from kbr.eval.predict import load_model, predict, save_preds
+    from kbr.eval.predict import (
+        TAKEAWAY_WHAT,
+        check_free,
+        load_model,
+        predict,
+        save_preds,
+        sha256_file,
+        takeaway_paths,
+        takeaway_stems,
+        write_takeaway,
+    )
     from kbr.eval.sizes import default_sizes, export_record, trained_size
 
     device = resolve_device(device)
-    sources, names, targets = _inputs(input_)
+    sources, names, targets, image_names = _inputs(input_)
+    stems = None
+    if depth_out is not None:  # every check before the model runs: a refusal writes nothing, the NPZ included
+        if what not in TAKEAWAY_WHAT:
+            raise ValueError(f"--what {what!r}: choose {' or '.join(TAKEAWAY_WHAT)}")
+        if not png_scale > 0:
+            raise ValueError(f"--png-scale {png_scale}: must be positive")
+        if Path(depth_out).exists() and not Path(depth_out).is_dir():
+            raise ValueError(f"{depth_out}: not a folder (--depth-out)")
+        try:
+            stems = takeaway_stems(image_names, sources)
+        except ValueError as e:
+            raise ValueError(f"{input_}: {e}") from None
+        check_free([p for ps in takeaway_paths(depth_out, stems, depth_format) for p in ps], force)
     resample = "pil" if targets is not None else "torch"
     exported = export_record(ckpt) if Path(ckpt).is_file() else None
     if exported is not None:  # a model of `kbr train export`: traced at one input size
@@ -147,7 +192,12 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         pred = predict(model, sources, sizes, batch_size=batch_size, device=device, progress=update,
                        resample=resample)
     uniform = len(set(sizes)) == 1
-    save_preds(out, pred, size=np.asarray(sizes[0] if uniform else sizes, dtype=np.int32))
+    save_preds(out, pred, size=np.asarray(sizes[0] if uniform else sizes, dtype=np.int32),
+               names=np.asarray(image_names, dtype=str), ckpt=np.asarray(str(Path(ckpt).resolve())),
+               ckpt_sha256=np.asarray(sha256_file(ckpt)))
+    if depth_out is not None:
+        write_takeaway(depth_out, stems, sources, pred, what=what, fmt=depth_format, png_scale=png_scale,
+                       force=force)
     if viz is not None:
         write_panels(viz, sources, pred, names, depths=targets, vmin=viz_range[0] if viz_range else None,
                      vmax=viz_range[1] if viz_range else None)
@@ -172,7 +222,8 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
             or ``none``.
         cloud: point-cloud metrics; default: what the targets say, else on.
         cloud_stride: query every n-th point of the clouds; None = the protocol's (``kbr``: 2, ``corrected``: 1).
-        model: model name stored in the result.
+        model: model name stored in the result; default: the checkpoint path the predictions NPZ records
+            (``ckpt``, beside ``ckpt_sha256``, which the result also holds), None for an NPZ without it.
         jobs: worker processes.
         cloud_max_points: cap on the points queried per cloud (the stride is raised above it; see
             ``eval.metrics``); None or 0 = no cap.
@@ -191,7 +242,7 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
             valid pixel (``eval.score.NothingScored``: the message names the predictions file).
     """
     from kbr.eval.align import parse_align
-    from kbr.eval.predict import load_preds
+    from kbr.eval.predict import load_pred_meta, load_preds
     from kbr.eval.protocol import check_protocol
     from kbr.eval.score import NothingScored, ScoreConfig, score
     from kbr.eval.targets import load_targets
@@ -202,6 +253,9 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
         raise ValueError(f"{targets}: converted with --protocol {t.protocol}, scored with --protocol {protocol}: "
                          f"score with --protocol {t.protocol} or convert again with --protocol {protocol}")
     p = load_preds(preds)
+    meta = load_pred_meta(preds)  # NPZs written before the provenance fields hold none: None
+    if model is None:
+        model = meta["ckpt"]
     spec = t.spec
     if crop == "auto":
         crop = spec.crop_for(protocol) if spec else "none"
@@ -220,7 +274,8 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
             result = score(p, t, cfg, progress=lambda _: update(next(done)), jobs=jobs)
         except NothingScored as e:
             raise NothingScored(f"{preds}: {e} against {targets}") from None
-    result = {"dataset": t.dataset or Path(targets).stem, "model": model, "preds": str(preds),
+    result = {"dataset": t.dataset or Path(targets).stem, "model": model,
+              **({"ckpt_sha256": meta["ckpt_sha256"]} if meta["ckpt_sha256"] else {}), "preds": str(preds),
               "targets": str(targets), **{k: v for k, v in result.items() if k != "dataset"}}
     if out is not None:
         out = Path(out)
