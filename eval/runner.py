@@ -124,8 +124,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         viz_range: a fixed disparity range (lo, hi) for every visualisation (default: each image's 5th-95th
             percentile, ``eval.viz``); with ground truth in 1/m.
         depth_out: if given, one file per image in this folder, named after the image (``<stem>.png``/``.npy``,
-            sub-folders kept: ``eval.predict.takeaway_stems``), at the image's own size: the disparity upsampled as
-            the authors' quickstart does (``eval.predict.write_takeaway``).
+            sub-folders kept: ``eval.takeaway.takeaway_stems``), at the image's own size: the disparity upsampled as
+            the authors' quickstart does (``eval.takeaway.write_takeaway``).
         depth_format: ``png16`` (uint16 ``value * png_scale``), ``npy`` (float32) or ``both``.
         what: ``depth`` (``1 / disparity``) or ``disparity``, both up to scale.
         png_scale: the 16-bit PNG's scale (256, as KITTI's).
@@ -144,17 +144,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
             (without ``force``; nothing is written then).
     """
     from kbr.eval.panel import write_panels
-    from kbr.eval.predict import (
-        TAKEAWAY_WHAT,
-        check_free,
-        load_model,
-        predict,
-        save_preds,
-        sha256_file,
-        takeaway_paths,
-        takeaway_stems,
-        write_takeaway,
-    )
+    from kbr.eval.predict import load_model, predict, save_preds
+    from kbr.eval.takeaway import TAKEAWAY_WHAT, check_free, sha256_file, takeaway_paths, takeaway_stems, write_takeaway
     from kbr.eval.sizes import default_sizes, export_record, trained_size
 
     device = resolve_device(device)
@@ -242,7 +233,8 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
             valid pixel (``eval.score.NothingScored``: the message names the predictions file).
     """
     from kbr.eval.align import parse_align
-    from kbr.eval.predict import load_pred_meta, load_preds
+    from kbr.eval.predict import load_preds
+    from kbr.eval.takeaway import load_pred_meta
     from kbr.eval.protocol import check_protocol
     from kbr.eval.score import NothingScored, ScoreConfig, score
     from kbr.eval.targets import load_targets

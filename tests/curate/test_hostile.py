@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -43,9 +44,9 @@ def _rename_number(log_dir: Path, target: str, *args) -> int:
     counts: dict[str, int] = {}
     for line in log.read_text().splitlines():
         tid, _, call = line.partition(" ")
-        if call.startswith("rename("):
+        if call.startswith("rename("):  # (under load strace may split a call: `rename("a", "b" <unfinished ...>`)
             counts[tid] = counts.get(tid, 0) + 1
-            if call.split(", ")[1].rstrip('") =0-1').endswith(target):
+            if (m := re.match(r'rename\("[^"]*", "([^"]*)"', call)) and m.group(1).endswith(target):
                 return counts[tid]
     raise AssertionError(f"no rename to {target}")
 

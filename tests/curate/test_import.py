@@ -292,7 +292,7 @@ def test_mixture_trains_and_shows(tmp_path):
     r = CliRunner().invoke(train_app, ["fit", "--config", "tiny", *data, "--out", str(tmp_path / "run"),
                                        "--max-steps", "3", "--device", "cpu", "--no-progress", "--set",
                                        "data.workers=0", "--set", "data.batch_size=2", "--set",
-                                       "data.n_per_epoch={default: 4}", "--set", "data.val_batches=1"])
+                                       "data.n_per_epoch={default: 2}", "--set", "data.val_batches=1"])  # 3 steps an epoch: step 3 validates
     assert r.exit_code == 0, r.output
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert any(rec.get("step") == 3 for rec in log)

@@ -106,7 +106,7 @@ def test_png16_decodes_to_the_depth_within_the_quantisation(tmp_path, tiny_model
     disp = np.load(tmp_path / "e" / "a.npy")
     png = np.asarray(Image.open(tmp_path / "e" / "a.png")).astype(np.float64)
     assert np.abs(png / 1000 - disp).max() <= 0.5 / 1000 + 1e-6
-    from kbr.eval.predict import encode_png16
+    from kbr.eval.takeaway import encode_png16
 
     assert encode_png16(np.array([0.0, -1.0, np.nan, np.inf, 1e-6, 1e6])).tolist() == [0, 0, 0, 0, 1, 65535]
 

@@ -241,7 +241,9 @@ def test_val_spread_covers_every_video(tmp_path):
 def test_val_loss_per_dataset_logged(mini, tmp_path):
     other = make_dataset(tmp_path, "other", videos=3, val_last=4)
     out = tmp_path / "run"
-    fit(tiny_cfg(), [mini, other], out, device="cpu", max_steps=1, progress=False)
+    # two samples of each an epoch, batch 2: step 2 ends the first epoch, a validation point of the schedule
+    fit(tiny_cfg(**{"data.n_per_epoch": "{default: 2}"}), [mini, other], out, device="cpu", max_steps=2,
+        progress=False)
     recs = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     val = [r for r in recs if "val_loss" in r][-1]
     assert {"val_loss/mini", "val_loss/other"} <= set(val)
