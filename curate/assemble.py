@@ -18,7 +18,6 @@ from kbr.curate.intrinsics.camera import DISTORTION
 from kbr.curate.intrinsics.resolve import camera
 from kbr.curate.manifest import ManifestRow
 from kbr.curate.sampling import assign_shot_splits, assign_splits
-from kbr.curate.shots.contact import write_html, write_png
 from kbr.curate.state import Plan, plans
 from kbr.curate.status import IO_ERROR, OK
 from kbr.curate.util import read_json, redact_url
@@ -58,7 +57,9 @@ def _shot_splits(p: Plan, cfg: CurateConfig) -> dict[int, str]:
 
 
 def _frame_rows(part: pa.Table, p: Plan, vrow: dict, cfg: CurateConfig) -> pa.Table:
-    part = part.sort_by([("frame", "ascending")])
+    frames = part.column("frame").to_pylist()
+    if any(a > b for a, b in zip(frames, frames[1:])):  # (written in order: sorting, casting import pyarrow.compute)
+        part = part.sort_by([("frame", "ascending")])
     n = part.num_rows
     cols = {name: part.column(name) for name in part.column_names}
     const = {"dataset": cfg.dataset, "category": p.row.category, "subcategory": p.row.subcategory,
@@ -71,7 +72,8 @@ def _frame_rows(part: pa.Table, p: Plan, vrow: dict, cfg: CurateConfig) -> pa.Ta
     else:
         splits = assign_splits(n, cfg.val_frac, cfg.split_gap)
     cols["split"] = pa.array(splits, pa.string())
-    return pa.table({f.name: cols[f.name].cast(f.type) for f in FRAMES}, schema=FRAMES)
+    return pa.table({f.name: cols[f.name] if cols[f.name].type == f.type else cols[f.name].cast(f.type)
+                     for f in FRAMES}, schema=FRAMES)
 
 
 def _scene_rows(p: Plan, part: pa.Table | None, cfg: CurateConfig) -> list[dict]:
@@ -122,6 +124,8 @@ def assemble(rows: list[ManifestRow], cfg: CurateConfig,
                 vrow.update(status="not_extracted", n_frames=0, error=f"frames/{p.row.video_id}: {problem}: run "
                             "`kbr curate frames` to redo this video")
         if p.shots:
+            from kbr.curate.shots.contact import write_html, write_png  # (CribsTV only: PIL's drawing and more)
+
             scenes += _scene_rows(p, part, cfg)
             try:
                 write_html(p.row.video_id, p.shots, cfg.contact_dir)

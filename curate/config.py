@@ -12,15 +12,18 @@ import math
 import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from kbr.curate.download.fetch import DownloadOptions, parse_rate
 from kbr.curate.executor import EXECUTORS, RayOptions
-from kbr.curate.frames import FrameParams, params_options
 from kbr.curate.intrinsics.plan import IntrinsicsParams
 from kbr.curate.manifest import SAFE_NAME, ManifestRow
 from kbr.curate.runlog import LOG_NAME
 from kbr.curate.shots.detect import DETECTORS, DetectParams, ShotTask, Thresholds
 from kbr.curate.util import redact_url
+
+if TYPE_CHECKING:
+    from kbr.curate.frames import FrameParams
 
 KINDS = ("slowtv", "cribstv")
 IMPORT_KINDS = ("kitti", "mannequin")  # `kbr curate import`: image folders, never a manifest
@@ -216,6 +219,8 @@ class CurateConfig:
 
     def frame_params(self, row: ManifestRow, sha256: str, shots: tuple = ()) -> FrameParams:
         """The frame-stage parameters of one row (its own trims win over the run's)."""
+        from kbr.curate.frames import FrameParams  # (here: the frame stage's pyarrow and PyAV cost `--help` ~0.5 s)
+
         common = {"fps": str(self.fps), "image_format": self.image_format, "jpeg_quality": self.jpeg_quality,
                   "source_sha256": sha256}
         if self.kind == "cribstv":
@@ -230,6 +235,8 @@ class CurateConfig:
 
         For CribsTV also the detector settings and shot thresholds, which decide the kept shots.
         """
+        from kbr.curate.frames import params_options
+
         out = params_options(asdict(self.frame_params(row, "")))
         if self.kind == "cribstv":
             d, t = self.detect, self.thresholds

@@ -110,7 +110,8 @@ def verify(out_dir: Path, root: Path, done: dict | None = None) -> tuple[pa.Tabl
         ``(part table, None)`` when everything checks, else ``(None, what is wrong)`` in one line.
     """
     try:
-        part = pq.read_table(out_dir / PART)
+        with pq.ParquetFile(out_dir / PART) as f:  # (one file: read_table's dataset layer costs a run ~0.1 s)
+            part = f.read()
     except FileNotFoundError:
         return None, f"{PART} is missing"
     except (OSError, pa.ArrowException) as e:

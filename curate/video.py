@@ -287,8 +287,10 @@ def sample_displayed(path: Path, blocks: list[list[Tick]], *, seek: bool = True,
                     raise VideoError(f"truncated: decoding stops at {float(prev[0]):.2f} s of "
                                      f"{float(dec.duration):.2f} s")
                 yield tick, prev[0], prev[1]
-        if check_end:
-            dec.check_end(truncation_tolerance_s, eof, None if seek else it)
+        if check_end:  # decode on to the end when it is nearer than a seek is worth (as between runs), else seek
+            last_t = pending[0] if pending else prev[0] if prev else None
+            near = last_t is not None and dec.duration - Fraction(truncation_tolerance_s) - last_t <= min_seek_gap_s
+            dec.check_end(truncation_tolerance_s, eof, it if not seek or near else None)
     finally:
         if info is not None:
             info["ts_repaired"] = dec.repaired

@@ -6,11 +6,18 @@ The three parts install as sub-packages of this one: ``kbr.curate`` (the folder 
 shadows them. The ``kbr`` command is :mod:`kbr.cli`. docs/api.md shows the Python API.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("kbr")
-except PackageNotFoundError:  # a source tree that was never installed
-    __version__ = "0+unknown"
-
 __all__ = ["__version__"]
+
+
+def __getattr__(name: str) -> str:
+    """``__version__``, read when first asked for: importlib.metadata costs every ``kbr`` start-up ~0.06 s."""
+    if name != "__version__":
+        raise AttributeError(f"module 'kbr' has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        value = version("kbr")
+    except PackageNotFoundError:  # a source tree that was never installed
+        value = "0+unknown"
+    globals()["__version__"] = value
+    return value

@@ -39,7 +39,6 @@ from kbr.curate.status import (
     is_permanent,
 )
 from kbr.curate.util import atomic_write_json, commit, disk_error, file_stamp, read_json, redact_url, sha256_file
-from kbr.curate.video import VideoError, probe
 
 # itag 136 is YouTube's 1280x720 H.264 video-only stream, the one the paper used; then any 720p H.264
 # video-only stream; then the largest video-only stream up to 720p that is not AV1 (resolution matters
@@ -105,10 +104,10 @@ def parse_rate(limit: str | None) -> int | None:
     Raises:
         ValueError: when yt-dlp would refuse the value, or it is not above 0.
     """
-    from yt_dlp.utils import parse_bytes
-
     if limit is None:
         return None
+    from yt_dlp.utils import parse_bytes  # (here, not above: importing yt-dlp costs a run without a rate ~0.3 s)
+
     rate = parse_bytes(limit.strip())
     if rate is None or rate <= 0:
         raise ValueError(f"--limit-rate {limit!r}: expected bytes per second above 0, e.g. 50K, 4.2M or 1048576")
@@ -250,6 +249,8 @@ def _backoff(attempt: int, status: str, opts: DownloadOptions) -> float:
 
 
 def _probe_record(file: Path) -> dict:
+    from kbr.curate.video import probe  # (here: PyAV costs every `kbr curate` start-up ~0.2 s)
+
     p = probe(file)
     return {"duration_s": p.duration_s, "fps": p.fps, "width": p.width, "height": p.height, "vcodec": p.vcodec}
 
@@ -265,6 +266,8 @@ def verified(file: Path, rec: dict) -> bool:
 
 def _finish(rec: dict, file: Path) -> dict:
     """Checksum and probe a complete file into `rec`; a file that does not probe becomes ``corrupt``."""
+    from kbr.curate.video import VideoError
+
     try:
         rec.update(_probe_record(file), status=OK, error=None)
     except VideoError as e:

@@ -6,9 +6,10 @@ K is only ever built from fx, fy, cx, cy; distortion terms stay in their own key
 from __future__ import annotations
 
 import math
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-import numpy as np
+if TYPE_CHECKING:  # (numpy is imported where it is used: `kbr curate --help` goes without it)
+    import numpy as np
 
 
 class Acceptance(Protocol):
@@ -76,6 +77,8 @@ def check_camera(k: dict, size: tuple[int, int], n_registered: int, n_images: in
     Returns:
         ``(status, error)``: ``("ok", None)`` or a failure class with the reason.
     """
+    import numpy as np
+
     need = max(params.min_registered, math.ceil(params.min_registered_frac * n_images))
     if n_registered < need:
         return "too_few_registered", f"{n_registered}/{n_images} frames registered, need {need}"
@@ -96,6 +99,8 @@ def check_camera(k: dict, size: tuple[int, int], n_registered: int, n_images: in
 
 def K_matrix(result: dict) -> np.ndarray | None:  # K is the field's name
     """(3, 3) float64 intrinsics from a result; the skew slot is always 0. None when the result has no K."""
+    import numpy as np
+
     if result.get("fx") is None:
         return None
     return np.array([[result["fx"], 0.0, result["cx"]], [0.0, result["fy"], result["cy"]], [0.0, 0.0, 1.0]])

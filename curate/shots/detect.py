@@ -51,12 +51,14 @@ import math
 from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from pathlib import Path
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from kbr.curate.sampling import Tick, shot_ticks
 from kbr.curate.status import RERUN, StageResult
 from kbr.curate.util import atomic_write_bytes, atomic_write_json, read_json
+
+if TYPE_CHECKING:  # (numpy is imported where it is used: `kbr curate --help` goes without it)
+    import numpy as np
 
 ANALYSIS_WIDTH = 320
 REASONS = ("short", "static", "blur", "zoom", "manual")
@@ -176,6 +178,8 @@ def missed_cut_hints(shots: list[dict], detector: str = "adaptive") -> list[tupl
         shots: shot records with ``start_s``, ``end_s``, ``peak_s`` and ``peak_score``.
         detector: the detector that found them (adaptive also suggests ``--detector content``).
     """
+    import numpy as np
+
     lengths = [s["end_s"] - s["start_s"] for s in shots]
     median = float(np.median(lengths)) if lengths else 0.0
     alt = " or --detector content" if detector == "adaptive" else ""
@@ -224,6 +228,7 @@ def flow_stats(g0: np.ndarray, g1: np.ndarray) -> tuple[float, float, float] | N
     centre: about 1 for a zoom about the centre, about 0 for a pan.
     """
     import cv2
+    import numpy as np
 
     pts = cv2.goodFeaturesToTrack(g0, maxCorners=400, qualityLevel=0.01, minDistance=6)
     if pts is None or len(pts) < 8:
@@ -254,6 +259,7 @@ def sharpness(g: np.ndarray, tiles: int = 4) -> float:
     making a defocused frame look sharp.
     """
     import cv2
+    import numpy as np
 
     lap = cv2.Laplacian(g, cv2.CV_64F)
     h, w = lap.shape
@@ -353,6 +359,8 @@ def detect_video(task: ShotTask) -> StageResult:
 
 
 def _median(xs: list[float]) -> float | None:
+    import numpy as np
+
     return float(np.median(xs)) if xs else None
 
 
