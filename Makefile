@@ -33,10 +33,11 @@ demo: setup
 	$(BIN)/kbr train fit --config tiny --data demo/data/corridor --out demo/runs/tiny --max-steps 300
 	$(BIN)/python -m kbr.eval.demo_trained demo/eval_trained --data demo/data/corridor --run demo/runs/tiny
 
-# The everyday tier: ruff, the docs check and every test but the learning checks (about 10 minutes on 2 cores).
+# The everyday tier: ruff, the docs check and every test but the learning checks, on $(JOBS) pytest workers
+# (pytest-xdist; about 10 minutes on 2 cores).
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not learning"
+	$(BIN)/python -m pytest -q -m "not learning" -n $(JOBS)
 
 # The learning checks: tiny trained on rendered scenes with exact depth, held to bounds on held-out AbsRel.
 test-learning: setup

@@ -2,6 +2,16 @@
 
 from __future__ import annotations
 
+import os
+
+# On pytest-xdist workers (make test: -n $(JOBS)), each worker and the processes it starts run one OpenMP/BLAS
+# thread. Two workers of two threads each on two cores spin-wait on each other: measured side by side on this
+# machine, tests/train/test_{trainer,chunking,monitor}.py took 3m29s (user 6m27s) with torch's default threads
+# and 1m04s (user 1m31s) with one. Set here, before anything imports torch, numpy or pycolmap.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
 import pytest
 
 from kbr.eval.synth.clips import render_video

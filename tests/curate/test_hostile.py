@@ -40,7 +40,8 @@ def _kill_at_rename(n: int, paths: list[Path], *args) -> subprocess.CompletedPro
 def _rename_number(log_dir: Path, target: str, *args) -> int:
     """Which rename of its thread ``kbr curate ARGS`` renames a file to `target` (a name ending) with: n for `when`."""
     log = log_dir / "renames.log"
-    assert _strace(["-o", str(log), "-e", "trace=rename"], *args).returncode in (0, 1)
+    r = _strace(["-o", str(log), "-e", "trace=rename"], *args)
+    assert r.returncode in (0, 1), r.stdout + r.stderr
     counts: dict[str, int] = {}
     for line in log.read_text().splitlines():
         tid, _, call = line.partition(" ")
@@ -48,7 +49,7 @@ def _rename_number(log_dir: Path, target: str, *args) -> int:
             counts[tid] = counts.get(tid, 0) + 1
             if (m := re.match(r'rename\("[^"]*", "([^"]*)"', call)) and m.group(1).endswith(target):
                 return counts[tid]
-    raise AssertionError(f"no rename to {target}")
+    raise AssertionError(f"no rename to {target} (exit {r.returncode}):\n{r.stdout}{r.stderr}\n{log.read_text()}")
 
 
 @pytest.fixture(scope="module")

@@ -289,10 +289,11 @@ def test_mixture_trains_and_shows(tmp_path):
     data = [a for d in (slowtv, root / "kitti", root / "mannequin") for a in ("--data", str(d))]
     small = ["--set", "model.depth.pretrained=false", "--set", "model.pose.pretrained=false",
              "--set", "model.depth.encoder=resnet10t", "--set", "model.pose.encoder=resnet10t"]
+    # n_per_epoch 2 of each of the 3 datasets at batch 2: 3 steps an epoch, so step 3 validates
     r = CliRunner().invoke(train_app, ["fit", "--config", "tiny", *data, "--out", str(tmp_path / "run"),
                                        "--max-steps", "3", "--device", "cpu", "--no-progress", "--set",
                                        "data.workers=0", "--set", "data.batch_size=2", "--set",
-                                       "data.n_per_epoch={default: 2}", "--set", "data.val_batches=1"])  # 3 steps an epoch: step 3 validates
+                                       "data.n_per_epoch={default: 2}", "--set", "data.val_batches=1"])
     assert r.exit_code == 0, r.output
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert any(rec.get("step") == 3 for rec in log)

@@ -166,9 +166,9 @@ def _run_killed(cmd: list[str], root: Path, kill_after_images: int) -> None:
 
 
 def test_kill_and_resume_gives_the_uninterrupted_index(tmp_path, server):
-    for name in ("long1", "long2"):
+    for name in ("resume1", "resume2"):  # not the long clips of tests/curate/conftest.py: those are 480x272
         render_video(server.folder / f"{name}.mp4", fps=30, duration_s=90, size=(320, 192), gop=60, seed=7)
-    manifest = write_manifest(tmp_path / "k.csv", url_rows(server, {"l1": "long1.mp4", "l2": "long2.mp4",
+    manifest = write_manifest(tmp_path / "k.csv", url_rows(server, {"l1": "resume1.mp4", "l2": "resume2.mp4",
                                                                     "gone": "nope.mp4"}))
     base = [sys.executable, "-m", "kbr.curate", "all", str(manifest), "--trim-s", "1", "--retries", "0"]
     subprocess.run([*base, "--root", str(tmp_path / "clean")], cwd=REPO, check=False, capture_output=True)
@@ -178,7 +178,7 @@ def test_kill_and_resume_gives_the_uninterrupted_index(tmp_path, server):
     server.requests.clear()
     done = subprocess.run([*base, "--root", str(killed)], cwd=REPO, capture_output=True, text=True)
     assert done.returncode == 1, done.stderr
-    assert "/long1.mp4" not in server.requests and "/long2.mp4" not in server.requests  # no re-download
+    assert "/resume1.mp4" not in server.requests and "/resume2.mp4" not in server.requests  # no re-download
     for clean, resumed in zip(tables(tmp_path / "clean", "k"), tables(killed, "k")):
         assert resumed.equals(clean)
     _, ft = tables(killed, "k")

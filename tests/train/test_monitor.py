@@ -76,7 +76,7 @@ def test_fit_warns_in_the_log_and_the_summary(tmp_path):
     frames = sorted((data / "frames").rglob("*.png"))
     for f in frames[1:]:
         shutil.copy(frames[0], f)
-    cfg = tiny_cfg(**{"optim.total_steps": 60, "aug.araug": 0})
+    cfg = tiny_cfg(**{"optim.total_steps": 60, "aug.araug": 0, "train.ckpt_every": 60})  # a checkpoint at the end only
     summary = fit(cfg, [data], tmp_path / "run", device="cpu", progress=False)
     recs = [json.loads(line) for line in open(tmp_path / "run" / "log.jsonl")]
     warned = [r for r in recs if "warning" in r]

@@ -73,7 +73,7 @@ def test_a_bad_pretrained_file_is_one_line(tmp_path, data, case):
     if case == "truncated_pth":
         bad, what = truncated(tmp_path / "cut.pth", good), "a damaged or truncated torch weights file ("
     elif case == "random_pth":
-        (tmp_path / "random.pth").write_bytes(os.urandom(4096))
+        (tmp_path / "random.pth").write_bytes(b"\x13" + os.urandom(4095))  # neither "PK" nor pickle's PROTO first
         bad, what = tmp_path / "random.pth", "not a torch weights file: neither a torch.save zip nor a pickle"
     else:  # resnet18's weights for tiny's resnet10t: the first key that differs, and the counts
         bad = resnet(tmp_path / "resnet18.safetensors", "resnet18")
@@ -96,7 +96,7 @@ def test_a_bad_init_file_is_one_line(tmp_path, data, case):
         path.write_bytes(b"")
         what = "not a torch checkpoint: the file is empty (0 bytes)"
     else:
-        path.write_bytes(os.urandom(4096))
+        path.write_bytes(b"\x13" + os.urandom(4095))  # anything but zip's "PK" or pickle's PROTO first
         what = "not a torch checkpoint: neither a torch.save zip nor a pickle"
     code, lines = fit_cli(data, tmp_path / "r", "--init", path)
     msg = one_line(code, lines, tmp_path / "r", f"error: --init {path}: ")
@@ -113,3 +113,20 @@ def test_a_file_that_needs_code_is_still_refused_as_such(tmp_path, data):
     code, lines = fit_cli(data, tmp_path / "r", "--init", tmp_path / "evil.pt")
     msg = one_line(code, lines, tmp_path / "r", f"error: --init {tmp_path / 'evil.pt'}: refused to unpickle ")
     assert "could run code" in msg
+
+
+def test_random_bytes_are_never_called_a_damaged_checkpoint(tmp_path):
+    """Was flaky: random bytes that happened to unpickle a few opcodes said "damaged or truncated" (1 run in ~20)."""
+    import numpy as np
+
+    from kbr.train.models.weight_files import load_torch
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "random.pt"
+    for _ in range(300):
+        blob = rng.bytes(4096)
+        if blob[:1] == b"\x80" or blob[:2] == b"PK":
+            continue
+        path.write_bytes(blob)
+        with pytest.raises(ValueError, match="neither a torch.save zip nor a pickle"):
+            load_torch(path)

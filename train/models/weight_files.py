@@ -51,6 +51,21 @@ def looks_like(path: Path) -> str | None:
     return f"a text file ({size:,} bytes, starting {first!r})"
 
 
+def not_a_torch_file(path: Path) -> str | None:
+    """What a file is when it is no ``torch.save`` output at all, else None (it may still be a damaged one).
+
+    ``torch.save`` writes a zip (``PK``; a truncated one still starts so), or in its legacy format a pickle of
+    protocol 2 or later, whose first byte is the PROTO opcode ``0x80``. Random bytes that happen to unpickle a few
+    opcodes before failing are still neither.
+    """
+    seen = looks_like(path)
+    if seen:
+        return seen
+    with open(path, "rb") as f:
+        head = f.read(2)
+    return None if head == b"PK" or head[:1] == b"\x80" else "neither a torch.save zip nor a pickle"
+
+
 def _first_line(e: BaseException) -> str:
     lines = str(e).strip().splitlines()
     line = lines[0] if lines else type(e).__name__
@@ -83,11 +98,11 @@ def load_torch(path: str | Path, safe_globals: list | tuple = (), what: str = "t
         if names:
             raise UnsafeFile(path, names) from None
         if names is None:
-            raise ValueError(f"{path}: not a {what}: {looks_like(path) or 'neither a torch.save zip nor a pickle'}"
-                             ) from None
+            seen = not_a_torch_file(path) or "neither a torch.save zip nor a pickle"
+            raise ValueError(f"{path}: not a {what}: {seen}") from None
         raise ValueError(f"{path}: not loadable as tensors and plain types ({_first_line(e)})") from None
     except (RuntimeError, EOFError, OSError, ValueError, IndexError, KeyError, AttributeError) as e:
-        seen = looks_like(path)
+        seen = not_a_torch_file(path)
         raise ValueError(f"{path}: not a {what}: {seen}" if seen else
                          f"{path}: a damaged or truncated {what} ({_first_line(e)})") from None
 
