@@ -145,8 +145,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
     """
     from kbr.eval.panel import write_panels
     from kbr.eval.predict import load_model, predict, save_preds
-    from kbr.eval.takeaway import TAKEAWAY_WHAT, check_free, sha256_file, takeaway_paths, takeaway_stems, write_takeaway
     from kbr.eval.sizes import default_sizes, export_record, trained_size
+    from kbr.eval.takeaway import TAKEAWAY_WHAT, check_free, sha256_file, takeaway_paths, takeaway_stems, write_takeaway
 
     device = resolve_device(device)
     sources, names, targets, image_names = _inputs(input_)
@@ -234,9 +234,9 @@ def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = 
     """
     from kbr.eval.align import parse_align
     from kbr.eval.predict import load_preds
-    from kbr.eval.takeaway import load_pred_meta
     from kbr.eval.protocol import check_protocol
     from kbr.eval.score import NothingScored, ScoreConfig, score
+    from kbr.eval.takeaway import load_pred_meta
     from kbr.eval.targets import load_targets
 
     check_protocol(protocol)
