@@ -44,7 +44,8 @@ def _rename_number(log_dir: Path, target: str, *args) -> int:
     assert r.returncode in (0, 1), r.stdout + r.stderr
     counts: dict[str, int] = {}
     for line in log.read_text().splitlines():
-        tid, _, call = line.partition(" ")
+        tid, _, call = line.partition(" ")  # strace pads short ids: `465   rename(...`
+        call = call.lstrip()
         if call.startswith("rename("):  # (under load strace may split a call: `rename("a", "b" <unfinished ...>`)
             counts[tid] = counts.get(tid, 0) + 1
             if (m := re.match(r'rename\("[^"]*", "([^"]*)"', call)) and m.group(1).endswith(target):
