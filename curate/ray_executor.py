@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 
-from kbr.curate.download.limiter import DownloadLimiter, Limits
+from kbr.curate.download.limiter import DownloadLimiter, LimiterCalls, Limits
 from kbr.curate.executor import (
     STAGE_RESOURCES,
     ExecutorError,
@@ -42,7 +42,7 @@ def ray_request(want: Resources, largest: dict, gpu_usable: bool) -> tuple[dict,
     return opts, clamped
 
 
-class RayLimiter:
+class RayLimiter(LimiterCalls):
     """The limiter actor seen through the `DownloadLimiter` methods; picklable into tasks."""
 
     def __init__(self, actor) -> None:
@@ -52,30 +52,6 @@ class RayLimiter:
         import ray
 
         return ray.get(getattr(self.actor, method).remote(*args))
-
-    def try_acquire(self, holder: str) -> float:
-        """0 when `holder` may start now, else the seconds to wait before asking again."""
-        return self._call("try_acquire", holder)
-
-    def renew(self, holder: str) -> bool:
-        """Keep `holder`'s slot; False when it was lost."""
-        return self._call("renew", holder)
-
-    def release(self, holder: str) -> None:
-        """Give `holder`'s slot back."""
-        self._call("release", holder)
-
-    def pause(self, seconds: float) -> None:
-        """Hold every start for `seconds`."""
-        self._call("pause", seconds)
-
-    def renew_every(self) -> float:
-        """How often a holder must renew, s."""
-        return self._call("renew_every")
-
-    def stats(self) -> dict:
-        """What the limiter granted this run."""
-        return self._call("stats")
 
 
 class RayExecutor:

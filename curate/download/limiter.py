@@ -129,7 +129,42 @@ class LimiterGone(RuntimeError):
 _GONE = (OSError, EOFError, ValueError)  # a refused or broken connection; a closed one (ValueError)
 
 
-class LimiterClient:
+class LimiterCalls:
+    """The `DownloadLimiter` methods, each forwarded to ``self._call(name, *args)``.
+
+    The one interface of the handles a worker holds, whatever serves the limiter: a multiprocessing manager
+    (`LimiterClient`) or a Ray actor (`curate.ray_executor.RayLimiter`).
+    """
+
+    def _call(self, name: str, *args):
+        raise NotImplementedError
+
+    def try_acquire(self, holder: str) -> float:
+        """See `DownloadLimiter.try_acquire`."""
+        return self._call("try_acquire", holder)
+
+    def renew(self, holder: str) -> bool:
+        """See `DownloadLimiter.renew`."""
+        return self._call("renew", holder)
+
+    def release(self, holder: str) -> None:
+        """See `DownloadLimiter.release`."""
+        self._call("release", holder)
+
+    def pause(self, seconds: float) -> None:
+        """See `DownloadLimiter.pause`."""
+        self._call("pause", seconds)
+
+    def renew_every(self) -> float:
+        """See `DownloadLimiter.renew_every`."""
+        return self._call("renew_every")
+
+    def stats(self) -> dict:
+        """See `DownloadLimiter.stats`."""
+        return self._call("stats")
+
+
+class LimiterClient(LimiterCalls):
     """A picklable handle on a `DownloadLimiter` served by a multiprocessing manager (`curate.executor`).
 
     A manager's own proxy connects to its server as soon as it is unpickled, so a task that carries it into a
@@ -157,30 +192,6 @@ class LimiterClient:
             return self._proxy._callmethod(name, args)
         except _GONE as e:
             raise LimiterGone(f"the run's download limiter stopped ({type(e).__name__})") from None
-
-    def try_acquire(self, holder: str) -> float:
-        """See `DownloadLimiter.try_acquire`."""
-        return self._call("try_acquire", holder)
-
-    def renew(self, holder: str) -> bool:
-        """See `DownloadLimiter.renew`."""
-        return self._call("renew", holder)
-
-    def release(self, holder: str) -> None:
-        """See `DownloadLimiter.release`."""
-        self._call("release", holder)
-
-    def pause(self, seconds: float) -> None:
-        """See `DownloadLimiter.pause`."""
-        self._call("pause", seconds)
-
-    def renew_every(self) -> float:
-        """See `DownloadLimiter.renew_every`."""
-        return self._call("renew_every")
-
-    def stats(self) -> dict:
-        """See `DownloadLimiter.stats`."""
-        return self._call("stats")
 
 
 @contextmanager
