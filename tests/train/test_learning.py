@@ -2,8 +2,8 @@
 self-supervised only (its default augmentations on), and compare the least-squares-aligned AbsRel on held-out
 (val) frames with the best constant-depth prediction.
 
-Two scenes (issue 16), both in the suite, each in a fresh process as a user's run is (a few minutes each on 2
-cores): the corridor (walls 1.6 m away, colour-block textures) and the slow room (a SlowTV-like camera drifting
+Two scenes (issue 16), both in the suite, each in a fresh process as a user's run is, on one thread, two at once
+(the two from-scratch runs, then the two fine-tunes; about 8 minutes a wave on 2 cores): the corridor (walls 1.6 m away, colour-block textures) and the slow room (a SlowTV-like camera drifting
 4-6 cm and 0.4 degrees per frame through a noise-textured 6 x 2.7 x 11 m room).
 ``python -m tests.train.test_learning DIR SCENE [SEED] [--given pose|depth] [--steps N]`` runs one check and prints
 its numbers as JSON; ``--given pose`` trains with the scene's true poses and K instead of the pose net's,
@@ -266,28 +266,56 @@ def write_K(index: Path, scene) -> None:
     pq.write_table(t, index)
 
 
-def check_in_a_process(tmp_path: Path, scene: str, *args: str) -> dict:
-    """One :func:`learning_check` in a fresh process, as a user's run is: state left by other tests in this process
-    (thread pools, native libraries such as COLMAP's) must not decide whether training converges."""
-    proc = subprocess.run([sys.executable, "-m", "tests.train.test_learning", str(tmp_path), scene, *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=1800)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+PARALLEL = 2  # checks at once, one thread each: the tier's two waves (from scratch, then the fine-tunes) on 2 cores
+
+
+def start_check(tmp_path: Path, scene: str, *args: str) -> subprocess.Popen:
+    """One :func:`learning_check` in a fresh process, as a user's run is (state left by other tests in this process,
+    thread pools and native libraries such as COLMAP's, must not decide whether training converges), on one thread:
+    the figures and bounds here were measured so (OMP_NUM_THREADS=1), and a result must not depend on the cores a
+    machine has (at 2 threads the corridor -> slow room fine-tune gave 0.81x on 2026-12-20 and 0.90x on 2026-12-23,
+    the same code)."""
+    import os
+
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    with open(tmp_path / "check.out", "w") as out, open(tmp_path / "check.err", "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "tests.train.test_learning", str(tmp_path), scene, *args],
+                                cwd=REPO, stdout=out, stderr=err, env={**os.environ, **THREADS})
+    proc.folder = tmp_path
+    return proc
+
+
+def finish_check(proc: subprocess.Popen) -> dict:
+    proc.wait(timeout=1800)
+    assert proc.returncode == 0, (proc.folder / "check.err").read_text()[-3000:]
+    return json.loads((proc.folder / "check.out").read_text().strip().splitlines()[-1])
+
+
+def run_checks(jobs: list[tuple]) -> list[dict]:
+    """``(folder, scene, *args)`` each, at most PARALLEL at once; their results in order."""
+    out: list[dict] = []
+    for i in range(0, len(jobs), PARALLEL):
+        procs = [start_check(*job) for job in jobs[i:i + PARALLEL]]
+        out += [finish_check(proc) for proc in procs]
+    return out
 
 
 @pytest.fixture(scope="module")
 def from_scratch(tmp_path_factory):
-    """``scene -> (its folder, its learning check)``: each scene trained from random weights once, for its own
-    check and as the start of the other's fine-tune."""
-    runs: dict[str, tuple[Path, dict]] = {}
+    """``scene -> (its folder, its learning check)``: each scene trained from random weights once (both at once),
+    for its own check and as the start of the other's fine-tune."""
+    folders = {scene: tmp_path_factory.mktemp(scene) for scene in SCENES}
+    results = run_checks([(folders[scene], scene) for scene in SCENES])
+    return {scene: (folders[scene], res) for scene, res in zip(SCENES, results)}.__getitem__
 
-    def get(scene: str) -> tuple[Path, dict]:
-        if scene not in runs:
-            folder = tmp_path_factory.mktemp(scene)
-            runs[scene] = folder, check_in_a_process(folder, scene)
-        return runs[scene]
 
-    return get
+@pytest.fixture(scope="module")
+def fine_tuned(from_scratch, tmp_path_factory):
+    """``(first, second) -> the check of the fine-tune on second from first's last.pt``, both run at once."""
+    jobs = [(tmp_path_factory.mktemp(f"{first}-to-{second}"), second, "--init",
+             str(from_scratch(first)[0] / "run" / "last.pt"), *FINE_TUNE_ARGS) for first, second in FINE_TUNES]
+    return dict(zip(FINE_TUNES, run_checks(jobs))).__getitem__
 
 
 @pytest.mark.parametrize("scene", ["corridor", "slow_room"])
@@ -323,10 +351,10 @@ FINE_TUNE_SPREAD = 0.02  # a collapsed net has 0 to 0.008
 
 
 @pytest.mark.parametrize("first, second", FINE_TUNES)
-def test_tiny_fine_tunes_from_weights(from_scratch, tmp_path, first, second):
-    pre_dir, pre = from_scratch(first)
+def test_tiny_fine_tunes_from_weights(from_scratch, fine_tuned, first, second):
+    pre = from_scratch(first)[1]
     scratch = from_scratch(second)[1]
-    res = check_in_a_process(tmp_path, second, "--init", str(pre_dir / "run" / "last.pt"), *FINE_TUNE_ARGS)
+    res = fine_tuned((first, second))
     ratio = res["trained"] / res["constant"]
     how = " ".join(FINE_TUNE_ARGS) or "(both nets)"
     print(f"learning check from weights ({first} {STEPS} steps, then {second} {STEPS} steps with --init {how}): "
