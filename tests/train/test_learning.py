@@ -343,7 +343,9 @@ def test_tiny_learns_depth(from_scratch, scene):
 # can collapse the slow room's depth (--init-nets depth on seed 1; --init from a 900-step corridor run). The suite
 # holds the corridor to the 0.7 (0.56 in the suite, 2 threads, 2026-12-20) and the slow room to a bound above
 # its figures (0.81 in the suite, spread 0.026) that a broken --init or a collapse (0.93 to 1.0, spread below 0.008)
-# does not pass.
+# does not pass. At 2 threads the same code later gave 0.90 on the slow room (2026-12-23): a 300-step fine-tune swings
+# with the thread count, so the suite runs each check on one thread. The suite on one thread (2026-12-23, seed 0):
+# from scratch corridor 0.675, slow room 0.798; slow room -> corridor 0.589, corridor -> slow room 0.800 (spread 0.081).
 FINE_TUNES = [("slow_room", "corridor"), ("corridor", "slow_room")]  # pretrain on the first, fine-tune on the second
 FINE_TUNE_ARGS: tuple[str, ...] = ()  # --init's default: both nets
 FINE_TUNE_RATIO = {"corridor": 0.7, "slow_room": 0.85}
