@@ -3,8 +3,9 @@ self-supervised only (its default augmentations on), and compare the least-squar
 (val) frames with the best constant-depth prediction.
 
 Two scenes (issue 16), both in the suite, each in a fresh process as a user's run is, on one thread, two at once
-(the two from-scratch runs, then the two fine-tunes; about 8 minutes a wave on 2 cores): the corridor (walls 1.6 m away, colour-block textures) and the slow room (a SlowTV-like camera drifting
-4-6 cm and 0.4 degrees per frame through a noise-textured 6 x 2.7 x 11 m room).
+(the two from-scratch runs, then the two fine-tunes; about 6 minutes a wave on 2 cores): the corridor (walls 1.6 m
+away, colour-block textures) and the slow room (a SlowTV-like camera drifting 4-6 cm and 0.4 degrees per frame
+through a noise-textured 6 x 2.7 x 11 m room).
 ``python -m tests.train.test_learning DIR SCENE [SEED] [--given pose|depth] [--steps N]`` runs one check and prints
 its numbers as JSON; ``--given pose`` trains with the scene's true poses and K instead of the pose net's,
 ``--given depth`` with its true depth and K instead of the depth net's (issue 16's diagnostics).
