@@ -233,6 +233,23 @@ def tiny_cfg(**over):
     return load_config("tiny", sets)
 
 
+def train_cli(*args):
+    """``kbr train fit ARGS`` in this process (typer's CliRunner); its result (``exit_code``, ``output``)."""
+    from typer.testing import CliRunner
+
+    from kbr.train.cli import app
+
+    return CliRunner().invoke(app, ["fit", *map(str, args)])
+
+
+def one_error_line(r) -> str:
+    """The one ``error:`` line of an exit-2 CLI run (it ends the output; no traceback)."""
+    assert r.exit_code == 2, r.output
+    lines = r.output.strip().splitlines()
+    assert "Traceback" not in r.output and [x for x in lines if x.startswith("error: ")] == lines[-1:], r.output
+    return lines[-1]
+
+
 # -- the eval converters' fixture files ----------------------------------------------------------------------
 
 

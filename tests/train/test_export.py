@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from kbr.train.export import load_depth_net
 from kbr.train.trainer import fit
-from tests.helpers import tiny_cfg
+from tests.helpers import one_error_line, tiny_cfg
 
 IMAGENET = {"mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]}
 
@@ -25,12 +25,6 @@ def _kbr(*args) -> object:
 
     return CliRunner().invoke(app, [str(a) for a in args])
 
-
-def _one_error_line(r) -> str:
-    assert r.exit_code == 2, r.output
-    lines = r.output.strip().splitlines()
-    assert "Traceback" not in r.output and [x for x in lines if x.startswith("error: ")] == lines[-1:], r.output
-    return lines[-1]
 
 
 @pytest.fixture(scope="module")
@@ -87,12 +81,12 @@ def test_torchscript_runs_without_kbr_and_predicts_what_the_checkpoint_does(best
 def test_export_never_overwrites_a_file_without_force(best, mini, tmp_path):
     out = tmp_path / "model.pt"
     out.write_bytes(b"mine")
-    msg = _one_error_line(_kbr("train", "export", best, "--out", out))
+    msg = one_error_line(_kbr("train", "export", best, "--out", out))
     assert msg == f"error: {out} exists: choose another --out, or --force to overwrite it"
     assert out.read_bytes() == b"mine" and not Path(f"{out}.json").exists()
     Path(f"{out}.json").write_text("{}")  # the record beside it counts too
     out.unlink()
-    msg = _one_error_line(_kbr("train", "export", best, "--out", out))
+    msg = one_error_line(_kbr("train", "export", best, "--out", out))
     assert msg == f"error: {out}.json exists: choose another --out, or --force to overwrite it"
     assert _kbr("train", "export", best, "--out", out, "--force").exit_code == 0
     assert json.loads(Path(f"{out}.json").read_text())["format"] == "torchscript"
@@ -105,20 +99,20 @@ def test_export_never_overwrites_a_file_without_force(best, mini, tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(m(x), load_depth_net(best)(x), rtol=0, atol=1e-5)
     folder = mini / "frames" / "mini_v0" / "0000"  # predict refuses another size than the one traced
-    msg = _one_error_line(_kbr("eval", "predict", default, folder, "--size", "48x64", "--out", tmp_path / "p.npz"))
+    msg = one_error_line(_kbr("eval", "predict", default, folder, "--size", "48x64", "--out", tmp_path / "p.npz"))
     assert msg == (f"error: {default}: an exported model takes 64x96 (its record), not --size 48x64: drop --size, "
                    "or export again with --size 48x64"), msg
 
 
 def test_export_of_something_else_is_one_line(best, tmp_path, monkeypatch):
     (tmp_path / "notes.pt").write_text("hello")
-    msg = _one_error_line(_kbr("train", "export", tmp_path / "notes.pt", "--out", tmp_path / "m.pt"))
+    msg = one_error_line(_kbr("train", "export", tmp_path / "notes.pt", "--out", tmp_path / "m.pt"))
     assert msg.startswith(f"error: {tmp_path / 'notes.pt'}: ") and "checkpoint" in msg
-    msg = _one_error_line(_kbr("train", "export", tmp_path / "none.pt"))
+    msg = one_error_line(_kbr("train", "export", tmp_path / "none.pt"))
     assert msg == f"error: {tmp_path / 'none.pt'}: no such checkpoint"
-    msg = _one_error_line(_kbr("train", "export", best, "--size", "48", "--out", tmp_path / "m.pt"))
+    msg = one_error_line(_kbr("train", "export", best, "--size", "48", "--out", tmp_path / "m.pt"))
     assert msg == "error: --size '48': expected HxW, e.g. 384x640"
-    msg = _one_error_line(_kbr("train", "export", best, "--format", "tflite", "--out", tmp_path / "m.pt"))
+    msg = one_error_line(_kbr("train", "export", best, "--format", "tflite", "--out", tmp_path / "m.pt"))
     assert msg == "error: --format tflite: choose torchscript or onnx"
     from kbr.train import export_model
 
@@ -126,7 +120,7 @@ def test_export_of_something_else_is_one_line(best, tmp_path, monkeypatch):
         raise RuntimeError("Tracer cannot infer type of output\nmore lines")
 
     monkeypatch.setattr(export_model, "_trace", refuse)  # a net the tracer refuses: one line, nothing written
-    msg = _one_error_line(_kbr("train", "export", best, "--out", tmp_path / "m.pt"))
+    msg = one_error_line(_kbr("train", "export", best, "--out", tmp_path / "m.pt"))
     assert msg == (f"error: {best}: the torchscript export failed at 48x64 (Tracer cannot infer type of output)")
     assert not (tmp_path / "m.pt").exists() and not (tmp_path / "m.pt.json").exists()
 
@@ -162,6 +156,6 @@ def test_onnx_without_its_exporter_is_one_line(best, tmp_path):
         pass
     else:
         pytest.skip("the ONNX exporter is installed")
-    msg = _one_error_line(_kbr("train", "export", best, "--format", "onnx", "--out", tmp_path / "m.onnx"))
+    msg = one_error_line(_kbr("train", "export", best, "--format", "onnx", "--out", tmp_path / "m.onnx"))
     assert msg.startswith("error: --format onnx needs the onnx and onnxscript packages (pip install"), msg
     assert not (tmp_path / "m.onnx").exists()

@@ -14,28 +14,16 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 import yaml
-from typer.testing import CliRunner
 
 from kbr.train.checkpoints import load_checkpoint
 from kbr.train.config import load_config, save_config
 from kbr.train.trainer import fit
-from tests.helpers import make_dataset, tiny_cfg
+from tests.helpers import make_dataset, one_error_line, tiny_cfg, train_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--device", "cpu", "--no-progress"]
 
 
-def _train_cli(*args) -> object:
-    from kbr.train.cli import app
-
-    return CliRunner().invoke(app, ["fit", *map(str, args)])
-
-
-def _one_error_line(r) -> str:
-    assert r.exit_code == 2, r.output
-    lines = r.output.strip().splitlines()
-    assert "Traceback" not in r.output and [x for x in lines if x.startswith("error: ")] == lines[-1:], r.output
-    return lines[-1]
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +53,7 @@ def test_a_resume_on_other_data_is_refused_and_leaves_the_run_alone(corridor, tm
     hikes = make_dataset(tmp_path / "data", "myhikes")
     copy = _copy(run, tmp_path / "copy")
     before = _files(copy)
-    msg = _one_error_line(_train_cli("--config", cfg_file, "--data", hikes, "--out", copy, "--max-steps", 6, *TINY))
+    msg = one_error_line(train_cli("--config", cfg_file, "--data", hikes, "--out", copy, "--max-steps", 6, *TINY))
     assert msg.startswith(f"error: {copy / 'last.pt'}: resuming on other data (--data 1: {data.resolve()} -> "
                           f"{hikes.resolve()})"), msg
     assert f"--init {copy / 'last.pt'}" in msg and "--no-resume" not in msg
@@ -78,13 +66,13 @@ def test_a_resume_on_a_changed_index_is_refused_and_a_moved_one_goes_on(corridor
     shutil.copytree(data, changed)
     frames = pq.read_table(changed / "index" / "frames.parquet")
     pq.write_table(frames.slice(0, frames.num_rows - 1), changed / "index" / "frames.parquet")  # one frame less
-    msg = _one_error_line(_train_cli("--config", cfg_file, "--data", changed, "--out", _copy(run, tmp_path / "a"),
+    msg = one_error_line(train_cli("--config", cfg_file, "--data", changed, "--out", _copy(run, tmp_path / "a"),
                                      "--max-steps", 6, *TINY))
     assert re.search(rf"--data 1 \({re.escape(str(changed.resolve()))}\): its index changed \(48 frames of 2 "
                      r"videos, rows [0-9a-f]{12} -> 47 frames of 2 videos, rows [0-9a-f]{12}\)", msg), msg
     moved = tmp_path / "moved" / "corridor"  # the same index in another place: the same data
     shutil.copytree(data, moved)
-    r = _train_cli("--config", cfg_file, "--data", moved, "--out", _copy(run, tmp_path / "b"), "--max-steps", 5, *TINY)
+    r = train_cli("--config", cfg_file, "--data", moved, "--out", _copy(run, tmp_path / "b"), "--max-steps", 5, *TINY)
     assert r.exit_code == 0, r.output
     assert load_config(tmp_path / "b" / "config.yaml").resolved["data"][0]["path"] == str(moved.resolve())
 

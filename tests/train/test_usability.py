@@ -12,23 +12,11 @@ from typer.testing import CliRunner
 from kbr.train.config import load_config, save_config
 from kbr.train.runlog import RunLog
 from kbr.train.trainer import fit
-from tests.helpers import make_dataset, tiny_cfg
+from tests.helpers import make_dataset, one_error_line, tiny_cfg, train_cli
 
 TINY = ["--device", "cpu", "--no-progress"]
 
 
-def _train_cli(*args) -> object:
-    from kbr.train.cli import app
-
-    return CliRunner().invoke(app, ["fit", *map(str, args)])
-
-
-def _one_error_line(r) -> str:
-    """The one ``error:`` line of an exit-2 run (it ends the output; no traceback)."""
-    assert r.exit_code == 2, r.output
-    lines = r.output.strip().splitlines()
-    assert "Traceback" not in r.output and [x for x in lines if x.startswith("error: ")] == lines[-1:], r.output
-    return lines[-1]
 
 
 def _params(path: Path) -> torch.Tensor:
@@ -50,7 +38,7 @@ def done(mini, tmp_path_factory) -> tuple[Path, Path]:
 
 def test_no_train_frames_names_the_cause(tmp_path):
     data = make_dataset(tmp_path, "short", videos=1, segments=1, per_segment=12, val_last=4, gap=8)
-    msg = _one_error_line(_train_cli("--config", "tiny", "--data", data, "--out", tmp_path / "r", *TINY))
+    msg = one_error_line(train_cli("--config", "tiny", "--data", data, "--out", tmp_path / "r", *TINY))
     assert msg == (f"error: no train frames in {data} (every frame is val or gap): curate with a smaller "
                    "--split-gap, less --trim-s or more --keep")
     assert not (tmp_path / "r").exists()
@@ -59,7 +47,7 @@ def test_no_train_frames_names_the_cause(tmp_path):
 def test_train_frames_without_supports_keep_the_support_message(tmp_path):
     data = make_dataset(tmp_path, "holes", videos=1, segments=1, per_segment=12, val_last=0, gap=0,
                         missing=(1, 3, 5, 7, 9, 11))
-    msg = _one_error_line(_train_cli("--config", "tiny", "--data", data, "--out", tmp_path / "r", *TINY))
+    msg = one_error_line(train_cli("--config", "tiny", "--data", data, "--out", tmp_path / "r", *TINY))
     assert "no train frame has both its ±1 support frames" in msg
 
 
@@ -72,7 +60,7 @@ def test_index_tables_of_two_builds_are_refused(tmp_path):
     frames = pq.read_table(data / "index" / "frames.parquet")
     for name, build in (("frames", b"build-2"), ("videos", b"build-1")):  # killed between one build's renames
         pq.write_table(frames.replace_schema_metadata({GENERATION: build}), data / "index" / f"{name}.parquet")
-    msg = _one_error_line(_train_cli("--config", "tiny", "--data", data, "--out", tmp_path / "r", *TINY))
+    msg = one_error_line(train_cli("--config", "tiny", "--data", data, "--out", tmp_path / "r", *TINY))
     assert msg == (f"error: {data / 'index'}: videos.parquet, frames.parquet come from different index builds (a run "
                    "was killed while renaming them): run `kbr curate index` to rebuild them")
     pq.write_table(frames.replace_schema_metadata({GENERATION: b"build-1"}), data / "index" / "frames.parquet")
@@ -91,15 +79,15 @@ def test_index_tables_of_two_builds_are_refused(tmp_path):
     ("data.batch_size=0", "error: override data.batch_size=0: data.batch_size must be >= 1, got 0"),
 ])
 def test_bad_override_is_one_line(mini, tmp_path, override, message):
-    r = _train_cli("--config", "tiny", "--data", mini, "--out", tmp_path / "r", "--set", override, *TINY)
-    assert _one_error_line(r) == message
+    r = train_cli("--config", "tiny", "--data", mini, "--out", tmp_path / "r", "--set", override, *TINY)
+    assert one_error_line(r) == message
     assert not (tmp_path / "r").exists()
 
 
 def test_unknown_encoder_names_the_closest_timm_models(mini, tmp_path):
-    r = _train_cli("--config", "tiny", "--data", mini, "--out", tmp_path / "r", "--set",
+    r = train_cli("--config", "tiny", "--data", mini, "--out", tmp_path / "r", "--set",
                    "model.depth.encoder=resnet999", *TINY)
-    msg = _one_error_line(r)
+    msg = one_error_line(r)
     assert msg.startswith("error: model.depth.encoder=resnet999: unknown timm model (closest: resnet")
     assert not (tmp_path / "r").exists()
 
@@ -123,7 +111,7 @@ def test_stopping_early_and_resuming_is_the_uninterrupted_run(mini, done, tmp_pa
 def test_rerunning_a_finished_run_says_so(mini, done):
     run, cfg_file = done
     log = (run / "log.jsonl").read_text()
-    r = _train_cli("--config", cfg_file, "--data", mini, "--out", run, "--max-steps", "4", *TINY)
+    r = train_cli("--config", cfg_file, "--data", mini, "--out", run, "--max-steps", "4", *TINY)
     assert r.exit_code == 0, r.output
     assert f"{run}: already finished at step 4" in r.output and "nan" not in r.output
     assert (run / "log.jsonl").read_text() == log
@@ -131,11 +119,11 @@ def test_rerunning_a_finished_run_says_so(mini, done):
 
 def test_resuming_with_another_schedule_is_refused(mini, done):
     run, cfg_file = done
-    r = _train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", "optim.epochs=3", *TINY)
-    msg = _one_error_line(r)
+    r = train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", "optim.epochs=3", *TINY)
+    msg = one_error_line(r)
     assert "resuming with another optimiser or schedule (optim.epochs: 6 -> 3)" in msg and "--no-resume" in msg
-    r = _train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", "data.batch_size=1", *TINY)
-    msg = _one_error_line(r)  # the same optim section, another batch size: another schedule
+    r = train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", "data.batch_size=1", *TINY)
+    msg = one_error_line(r)  # the same optim section, another batch size: another schedule
     assert "the run's LR schedule is 24 steps (drop at 16) but this config makes it 48" in msg
 
 
@@ -144,7 +132,7 @@ def test_resuming_with_another_schedule_is_refused(mini, done):
 def test_resuming_with_another_learning_rate_or_warm_up_is_refused(mini, done, override, change):
     # issue 27: the base LRs come back from the checkpoint, so a changed lr was ignored without a word
     run, cfg_file = done
-    msg = _one_error_line(_train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", override, *TINY))
+    msg = one_error_line(train_cli("--config", cfg_file, "--data", mini, "--out", run, "--set", override, *TINY))
     assert f"resuming with another optimiser or schedule ({change})" in msg
 
 
@@ -183,7 +171,7 @@ def test_epochs_count_the_same_in_log_bar_and_summary(mini, done, tmp_path):
     lines = RunLog(None, total=24, done=4, progress=True, epochs=6, terminal=False)  # a log file, SLURM: lines
     assert lines.bar is None and lines.progress_line({"step": 5, "epoch": 2, "loss": 0.1, "samples_per_s": 1.0}) \
         .startswith("step 5/24 (epoch 2/6): loss 0.1000, 1.0 samples/s, ")
-    r = _train_cli("--config", "tiny", "--data", mini, "--out", tmp_path / "c", "--max-steps", "1", *TINY,
+    r = train_cli("--config", "tiny", "--data", mini, "--out", tmp_path / "c", "--max-steps", "1", *TINY,
                    "--set", "data.workers=0", "--set", "data.size=[48, 64]", "--set", "data.batch_size=2")
     assert r.exit_code == 0, r.output
     assert "epoch" in r.output and "1/6" in r.output  # 200 steps an epoch: step 1 is in epoch 1 of 6
