@@ -146,7 +146,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
     from kbr.eval.panel import write_panels
     from kbr.eval.predict import load_model, predict, save_preds
     from kbr.eval.sizes import default_sizes, export_record, trained_size
-    from kbr.eval.takeaway import TAKEAWAY_WHAT, check_free, sha256_file, takeaway_paths, takeaway_stems, write_takeaway
+    from kbr.eval.takeaway import TAKEAWAY_WHAT, check_free, takeaway_paths, takeaway_stems, write_takeaway
+    from kbr.train.models.weights import sha256  # the checkpoint fingerprint train's records use too
 
     device = resolve_device(device)
     sources, names, targets, image_names = _inputs(input_)
@@ -185,7 +186,7 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
     uniform = len(set(sizes)) == 1
     save_preds(out, pred, size=np.asarray(sizes[0] if uniform else sizes, dtype=np.int32),
                names=np.asarray(image_names, dtype=str), ckpt=np.asarray(str(Path(ckpt).resolve())),
-               ckpt_sha256=np.asarray(sha256_file(ckpt)))
+               ckpt_sha256=np.asarray(sha256(ckpt)))
     if depth_out is not None:
         write_takeaway(depth_out, stems, sources, pred, what=what, fmt=depth_format, png_scale=png_scale,
                        force=force)

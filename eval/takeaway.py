@@ -4,8 +4,9 @@
 authors' quickstart does (jspenmar/slowtv_monodepth ``api/quickstart/run.py``: bilinear, ``align_corners=False``, on
 disparity), then stored as a 16-bit PNG (``value * 256``, KITTI's convention, 0 = no value), a float32 ``.npy`` or
 both. Each file is named after its image's relative path (sub-folders kept), and an existing file is refused unless
-``force`` (the house rule: outputs never overwrite a user's file). The NPZ's provenance fields (``names``, ``ckpt``,
-``ckpt_sha256``) are ``eval.predict``'s.
+``force`` (the house rule: outputs never overwrite a user's file). The predictions NPZ also says where it came from:
+``names``, ``ckpt`` and ``ckpt_sha256`` (read by ``load_pred_meta``; the fingerprint is train's,
+``kbr.train.models.weights.sha256``, as ``kbr train export`` and ``--init`` record it).
 """
 
 from __future__ import annotations
@@ -20,17 +21,6 @@ from kbr.eval.predict import IMAGE_SUFFIXES
 TAKEAWAY_FORMATS = ("png16", "npy", "both")
 TAKEAWAY_WHAT = ("depth", "disparity")
 PNG16_SCALE = 256.0  # KITTI's: a 16-bit PNG value v is v / 256 (metres for depth), 0 = no value
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file, read ``chunk`` bytes at a time (the checkpoint's fingerprint in a predictions NPZ)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def load_pred_meta(path: Path) -> dict:
