@@ -63,10 +63,15 @@ def quarter_turns(rotation: float | None) -> int:
 
 
 def upright(frame: av.VideoFrame):
-    """The frame as a PIL image, turned the way a player shows it (its display matrix's rotation)."""
+    """The frame as a PIL image, turned the way a player shows it (its display matrix's rotation).
+
+    The pixels are PyAV's ``to_image()``'s (the same swscale conversion to rgb24), but taken through
+    ``to_ndarray``: ``to_image`` copies row by row and then once more while holding the GIL, which with
+    the JPEG threads beside the decoder made the frame stage 1.9x slower (bench/extract.py).
+    """
     from PIL import Image
 
-    img = frame.to_image()
+    img = Image.fromarray(frame.to_ndarray(format="rgb24"))
     turns = quarter_turns(frame.rotation)
     return img.transpose((None, Image.Transpose.ROTATE_90, Image.Transpose.ROTATE_180,
                           Image.Transpose.ROTATE_270)[turns]) if turns else img

@@ -60,6 +60,26 @@ def test_avi_codecs_and_odd_sizes(tmp_path):
         check_displayed(tmp_path / "d", frames, player_times(tmp_path / CLIPS[vid][0]))
 
 
+PIXEL_FORMATS = {  # file: render_clip arguments; each decodes to another pixel format
+    "x264_420.mp4": {}, "x264_444.mp4": {"pix_fmt": "yuv444p"}, "x264_10bit.mkv": {"pix_fmt": "yuv420p10le"},
+    "odd.mp4": {"size": (322, 182)}, "mjpeg.avi": {"codec": "mjpeg"}, "odd_mjpeg.avi": {"codec": "mjpeg",
+    "size": (321, 181)}, "mpeg4.avi": {"codec": "mpeg4", "bframes": 2}, "cinepak.avi": {"codec": "cinepak"},
+}
+
+
+@pytest.mark.parametrize("file", list(PIXEL_FORMATS))
+def test_upright_gives_pyav_to_image_pixels(tmp_path, file):
+    """The stored images are what PyAV's to_image gives (the frames curated before upright stopped calling it)."""
+    r = render_clip(tmp_path / file, fps=10, duration_s=1, **PIXEL_FORMATS[file])
+    with av.open(str(r.path)) as c:
+        frames = list(c.decode(c.streams.video[0]))
+    assert frames
+    for f in frames:
+        img = upright(f)
+        assert img.mode == "RGB" and img.size == (f.width, f.height)
+        assert np.array_equal(np.asarray(img), np.asarray(f.to_image())), (file, f.format.name)
+
+
 @pytest.mark.parametrize("rotation", [-90, 90, 180])
 def test_upright_turns_frames_as_a_player_does(tmp_path, rotation):
     r = render_clip(tmp_path / "r.mp4", fps=10, duration_s=1, size=(96, 160), rotation=rotation)
