@@ -23,7 +23,7 @@ from rich.console import Console
 
 from kbr.curate.download.limiter import DownloadLimiter, LimiterClient, Limits
 from kbr.curate.status import CRASHED, IO_ERROR, LOST, StageResult
-from kbr.curate.util import die_with_parent, disk_error, release_inherited_locks, worker_count
+from kbr.curate.util import die_with_parent, disk_error, release_inherited_locks, usable_cpus, worker_count
 
 GiB = 1 << 30
 EXECUTORS = ("local", "ray")
@@ -217,7 +217,7 @@ class LocalExecutor:
 
     def threads(self, stage: str) -> int:
         """Native threads one task of `stage` may use: the machine shared among the jobs."""
-        return max(1, (os.cpu_count() or 1) // max(1, self.jobs))
+        return max(1, usable_cpus() // max(1, self.jobs))
 
     def limiter(self) -> SharedLimiter:
         """The download limiter every worker of this run shares."""

@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 from kbr.curate.index import FRAME_PART
 from kbr.curate.sampling import exact, grid_window, kept_blocks, shot_blocks
 from kbr.curate.status import OK, RERUN, StageResult
-from kbr.curate.util import TMP_MARK, atomic_write_json, commit, fsync_dir, read_json, tmp_name
+from kbr.curate.util import TMP_MARK, atomic_write_json, commit, fsync_dir, read_json, tmp_name, usable_cpus
 from kbr.curate.video import VideoError, duration, sample_displayed, upright, upright_size
 
 DONE = "_done.json"
@@ -94,6 +94,17 @@ class FrameTask:
     min_seek_gap_s: float = 5.0
     encode_threads: int = 2
     options: tuple[tuple[str, str], ...] = ()  # the run's options by name, kept in the marker (`params_options`)
+    threads: int = 0  # native threads the task may use (`Executor.threads`); 0: the usable CPUs
+
+
+def frame_threads(task: FrameTask) -> bool:
+    """Whether FFmpeg should decode `task`'s video with frame threads as well as slice threads.
+
+    Only when the task has more cores than the decoding thread and the JPEG threads beside it already use:
+    on 2 cores frame threads made a 60-s 720p clip's extraction 1.96 s against 1.70 s with slice threads
+    alone (same images; bench/extract.py), and with ``--jobs`` processes per core they oversubscribe.
+    """
+    return (task.threads or usable_cpus()) > 1 + max(1, task.encode_threads)
 
 
 def verify(out_dir: Path, root: Path, done: dict | None = None) -> tuple[pa.Table | None, str | None]:
@@ -170,7 +181,8 @@ def _write_images(task: FrameTask, dest: Path, info: dict | None = None) -> list
     with ThreadPoolExecutor(max_workers=max(1, task.encode_threads)) as pool:
         try:
             for tick, t_src, frame in sample_displayed(task.source, blocks, seek=task.seek,
-                                                      min_seek_gap_s=task.min_seek_gap_s, info=info):
+                                                      min_seek_gap_s=task.min_seek_gap_s, info=info,
+                                                      threads=frame_threads(task)):
                 seg_dir = dest / f"{tick.segment:04d}"
                 if tick.segment not in made_dirs:
                     seg_dir.mkdir(parents=True, exist_ok=True)

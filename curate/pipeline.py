@@ -124,7 +124,7 @@ def frames_stage(rows: list[ManifestRow], cfg: CurateConfig, ex: Executor) -> li
     """
     todo = [FrameTask(p.row.video_id, cfg.videos_dir / p.rec["file"], cfg.root,
                       cfg.data_dir / "frames" / p.row.video_id, p.params, cfg.seek, cfg.min_seek_gap_s,
-                      cfg.encode_threads, tuple(cfg.frame_options(p.row).items()))
+                      cfg.encode_threads, tuple(cfg.frame_options(p.row).items()), ex.threads("frames"))
             for p in plans(rows, cfg) if p.params is not None]
     results = _run_decoding(extract_video, todo, cfg, ex, "frames")
     for task, res in zip(todo, results):

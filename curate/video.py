@@ -42,6 +42,10 @@ class VideoError(RuntimeError):
     """A file that cannot be opened or decoded as far as its header claims (``corrupt``)."""
 
 
+class DecodeError(VideoError):
+    """FFmpeg failed on a packet: decoding stops there (the frames decoded before it are all given first)."""
+
+
 @dataclass(frozen=True)
 class Probe:
     """Header facts of a video stream (see `probe`)."""
@@ -153,7 +157,11 @@ class _Decoder:
         self._used = False
 
     def frames(self) -> Iterator[tuple[Fraction, av.VideoFrame]]:
-        """(time, frame) in decoder output order, times repaired; VideoError when decoding fails."""
+        """(time, frame) in decoder output order, times repaired.
+
+        Raises VideoError for timestamps that go back, and DecodeError when FFmpeg fails on a packet, after the
+        frames decoded before it (held back for reordering) have been given.
+        """
         self._used = True
         times: list[int] = []  # a heap of the buffered frames' timestamps
         queue: deque[av.VideoFrame] = deque()
@@ -173,9 +181,13 @@ class _Decoder:
                     last = heapq.heappop(times)
                     yield self._out(last, queue.popleft())
         except av.error.FFmpegError as e:
-            raise VideoError(f"decoding failed after {float(self.end):.2f} s: {e}") from None
+            failed = e
+        else:
+            failed = None
         while queue:
             yield self._out(heapq.heappop(times), queue.popleft())
+        if failed is not None:
+            raise DecodeError(f"decoding failed after {float(self.end):.2f} s: {failed}") from None
 
     def _out(self, pts: int, frame: av.VideoFrame) -> tuple[Fraction, av.VideoFrame]:
         if pts != frame.pts:
@@ -216,16 +228,17 @@ class _Decoder:
                 raise
             self.container.seek(ts, stream=self.stream, backward=False)  # no keyframe at the start: the first one
 
-    def check_end(self, tolerance_s: float, decoded_to_eof: bool, rest: Iterator | None = None) -> None:
+    def check_end(self, tolerance_s: float, decoded_to_eof: bool, rest: Iterator | None = None,
+                  problem: str = "") -> None:
         """Raise VideoError when decoding stops more than `tolerance_s` before the header duration.
 
         Args:
             tolerance_s: how much earlier than the header duration decoding may stop.
-            decoded_to_eof: the frames decoded so far already ran to the end of the file.
+            decoded_to_eof: the frames decoded so far already ran to the end of the file (or to a DecodeError).
             rest: an iterator of `frames` to run to the end instead of seeking near it.
+            problem: why decoding stopped, when it was a DecodeError (said in the error).
         """
         tol = Fraction(tolerance_s)
-        problem = ""
         if not decoded_to_eof:
             try:
                 it = rest if rest is not None else self.seek_before(max(Fraction(0), self.duration - tol))[0]
@@ -258,7 +271,8 @@ def sample_displayed(path: Path, blocks: list[list[Tick]], *, seek: bool = True,
         truncation_tolerance_s: a tick later than the last decodable frame by more than this, or a
             file whose decoding stops more than this before its header duration, is truncated, and
             raises VideoError.
-        threads: let FFmpeg decode with threads.
+        threads: let FFmpeg decode with frame threads as well (``thread_type="AUTO"``); else PyAV's default,
+            slice threads only. The images are the same.
         check_end: after the last tick, make sure the file decodes to (within the tolerance of) its end.
         info: when given, receives ``ts_repaired``: whether any timestamp had to be repaired.
     """
@@ -268,6 +282,7 @@ def sample_displayed(path: Path, blocks: list[list[Tick]], *, seek: bool = True,
         prev: tuple[Fraction, av.VideoFrame] | None = None
         pending: tuple[Fraction, av.VideoFrame] | None = None
         eof = from_start = False
+        problem = ""  # a DecodeError that ended decoding: an end of stream, judged by the truncation checks
         for block in blocks:
             t0 = block[0].t
             last_t = pending[0] if pending else prev[0] if prev else None
@@ -275,11 +290,14 @@ def sample_displayed(path: Path, blocks: list[list[Tick]], *, seek: bool = True,
                 it, from_start = dec.frames(), True
             elif it is None or (seek and last_t is not None and t0 - last_t > min_seek_gap_s):
                 it, pending, from_start = dec.seek_before(t0)
-                prev, eof = None, pending is None
+                prev, eof, problem = None, pending is None, ""
             for tick in block:
                 while not eof:
                     if pending is None:
-                        pending = next(it, None)
+                        try:
+                            pending = next(it, None)
+                        except DecodeError as e:
+                            problem = str(e)
                         if pending is None:
                             eof = True
                             break
@@ -290,12 +308,12 @@ def sample_displayed(path: Path, blocks: list[list[Tick]], *, seek: bool = True,
                     raise VideoError(f"no frame decodes at or before {float(tick.t):.2f} s")
                 if eof and tick.t - prev[0] > truncation_tolerance_s:
                     raise VideoError(f"truncated: decoding stops at {float(prev[0]):.2f} s of "
-                                     f"{float(dec.duration):.2f} s")
+                                     f"{float(dec.duration):.2f} s" + (f" ({problem})" if problem else ""))
                 yield tick, prev[0], prev[1]
         if check_end:  # decode on to the end when it is nearer than a seek is worth (as between runs), else seek
             last_t = pending[0] if pending else prev[0] if prev else None
             near = last_t is not None and dec.duration - Fraction(truncation_tolerance_s) - last_t <= min_seek_gap_s
-            dec.check_end(truncation_tolerance_s, eof, it if not seek or near else None)
+            dec.check_end(truncation_tolerance_s, eof, it if not seek or near else None, problem)
     finally:
         if info is not None:
             info["ts_repaired"] = dec.repaired

@@ -1,8 +1,11 @@
 """The ``kbr`` console entry point: mounts ``kbr curate``, ``kbr train`` and ``kbr eval``.
 
-Each package's ``cli`` module keeps its heavy imports inside the commands. When a package's optional
-dependencies are not installed (say, curating without torch), its group is still listed and explains
-which extra to install, so the other groups keep working.
+Each group's ``cli`` module is imported when the group is used (`_Groups`): ``kbr curate all`` does not
+import the training and evaluation commands (typer builds every command of an imported group, about
+0.1 s of start-up for the other two; bench/extract.py). Each package's ``cli`` module keeps its heavy
+imports inside the commands. When a package's optional dependencies are not installed (say, curating
+without torch), its group is still listed and explains which extra to install, so the other groups keep
+working.
 """
 
 from __future__ import annotations
@@ -10,12 +13,10 @@ from __future__ import annotations
 import importlib
 
 import typer
+from typer.core import TyperGroup
 
-app = typer.Typer(help="kbr: curate SlowTV/CribsTV, train KBR-style depth models, evaluate them zero-shot.",
-                  no_args_is_help=True, add_completion=False)
-
-GROUPS = (("curate", "build datasets from manifests"), ("train", "train depth models"),
-          ("eval", "score models zero-shot"))
+GROUPS = {"curate": "build datasets from manifests", "train": "train depth models",
+          "eval": "score models zero-shot"}
 
 
 def _missing(name: str, module: str):
@@ -29,21 +30,46 @@ def _missing(name: str, module: str):
     return explain
 
 
-for _name, _help in GROUPS:
+def _load(name: str):
+    """The click command of group `name` (its package's typer app, or `_missing`'s stand-in); None without one."""
+    holder = typer.Typer(add_completion=False)  # typer's own conversion, as `add_typer` under the root did
     try:
-        _sub = importlib.import_module(f"kbr.{_name}.cli").app
+        sub = importlib.import_module(f"kbr.{name}.cli").app
     except ModuleNotFoundError as e:
-        if e.name in (f"kbr.{_name}.cli", f"kbr.{_name}"):
-            continue  # the package has no CLI (yet)
+        if e.name in (f"kbr.{name}.cli", f"kbr.{name}"):
+            return None  # the package has no CLI (yet)
         if (e.name or "").split(".")[0] == "kbr":
             raise  # our own bug, not a missing extra
-        app.command(_name, help=f"{_help} (not installed)", context_settings={
-            "allow_extra_args": True, "ignore_unknown_options": True})(_missing(_name, e.name or "?"))
-        continue
-    app.add_typer(_sub, name=_name, help=_help)
+        holder.command(name, help=f"{GROUPS[name]} (not installed)", context_settings={
+            "allow_extra_args": True, "ignore_unknown_options": True})(_missing(name, e.name or "?"))
+    else:
+        holder.add_typer(sub, name=name, help=GROUPS[name])
+    holder.command("_", hidden=True)(lambda: None)  # (a second command, so that typer makes a group)
+    return typer.main.get_command(holder).commands[name]
+
+
+class _Groups(TyperGroup):
+    """The root group: lists `GROUPS` and imports a group's CLI only when that group is looked up."""
+
+    def list_commands(self, ctx) -> list[str]:
+        return [n for n in GROUPS if self.get_command(ctx, n) is not None]  # (help and completion: imports all)
+
+    def get_command(self, ctx, cmd_name: str):
+        if cmd_name not in self.commands and cmd_name in GROUPS:
+            if (cmd := _load(cmd_name)) is not None:
+                self.commands[cmd_name] = cmd
+        return self.commands.get(cmd_name)
+
+
+app = typer.Typer(cls=_Groups, help="kbr: curate SlowTV/CribsTV, train KBR-style depth models, evaluate them "
+                  "zero-shot.", no_args_is_help=True, add_completion=False)
+
+
+@app.callback()
+def _root() -> None:
+    """kbr: curate SlowTV/CribsTV, train KBR-style depth models, evaluate them zero-shot."""
 
 
 def main() -> None:
     """Run the ``kbr`` command line."""
     app()
-

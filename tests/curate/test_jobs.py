@@ -4,12 +4,13 @@ many workers and loaded the machine for minutes)."""
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 
 from kbr.curate.executor import LocalExecutor
 from kbr.curate.frames import FrameTask
 from kbr.curate.util import usable_cpus
-from kbr.eval.synth.clips import render_video
+from kbr.eval.synth.clips import render_clip, render_video
 from tests.helpers import curate, write_manifest
 
 
@@ -46,3 +47,24 @@ def test_a_large_jobs_is_capped_and_said(tmp_path):
     assert res.exit_code == 0, res.output
     n = min(3, usable_cpus())
     assert f"--jobs 8: {n} worker process" in res.output and f"{usable_cpus()} CPUs here" in res.output
+
+
+def test_frame_threads_only_where_the_jpeg_threads_leave_cores(tmp_path):
+    """FFmpeg's frame threads cost more than they give where the JPEG threads already use the cores
+    (bench/extract.py, 2 cores); they are for a task with cores to spare. The images are the same either way."""
+    from kbr.curate.frames import FrameParams, extract_video, frame_threads
+
+    base = _task("v")
+    assert not frame_threads(replace(base, threads=3, encode_threads=2))
+    assert frame_threads(replace(base, threads=4, encode_threads=2))
+    assert frame_threads(replace(base, threads=3, encode_threads=1))
+    assert LocalExecutor(jobs=1).threads("frames") == usable_cpus()
+    clip = render_clip(tmp_path / "c.mp4", fps=30, duration_s=8, gop=60, seed=3, bframes=2, size=(320, 180)).path
+    params = FrameParams(trim_start_s="0.5", trim_end_s="0.5", keep=20, every=30)
+    images = {}
+    for threads in (1, 64):
+        out = tmp_path / f"t{threads}" / "v"
+        res = extract_video(FrameTask("v", clip, tmp_path, out, params, threads=threads))
+        assert res["status"] == "ok" and res["n_frames"] > 20, res
+        images[threads] = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*.jpg"))}
+    assert images[1] == images[64]

@@ -4,6 +4,7 @@ import random
 from bisect import bisect_right
 from fractions import Fraction
 
+import av
 import pytest
 
 from kbr.curate.sampling import exact, grid_window, kept_blocks
@@ -73,3 +74,30 @@ def test_truncated_file_is_an_error_not_short_output(tmp_path):
     blocks = kept_blocks(grid_window(duration(cut), exact(0), exact(0), Fraction(10)), Fraction(10), 10, 10)
     with pytest.raises(VideoError, match="truncated|no frame decodes"):
         sampled(cut, blocks)
+
+
+@pytest.mark.parametrize("threads", [False, True])
+def test_a_packet_that_fails_gives_every_frame_decoded_before_it(tmp_path, threads):
+    """A cut file's last packet fails in FFmpeg: the frames decoded before it (up to 16 held back for
+    reordering) are still given, so every tick up to the cut is sampled and a cut within the tolerance is ok."""
+    from kbr.eval.synth.clips import truncate
+
+    r = render_video(tmp_path / "v.mp4", fps=30, duration_s=12, gop=30, seed=2)
+    cut = truncate(r.path, tmp_path / "cut.mp4", 0.96)
+    decoded = []
+    with av.open(str(cut)) as c:  # plain PyAV: where decoding of the cut file really stops
+        try:
+            for f in c.decode(c.streams.video[0]):
+                decoded.append(read_code(f.to_ndarray(format="rgb24")))
+        except av.error.FFmpegError:
+            pass
+    last = max(decoded)
+    assert 10 * 30 < last < 12 * 30 - 1, last
+    tolerance = 12 - (last + 1) / 30 + 0.3  # the cut is within it
+    window = grid_window(duration(cut), exact(0), exact(0), Fraction(10))
+    blocks = kept_blocks(window, Fraction(10), 200, 200)
+    got = sampled(cut, blocks, threads=threads, truncation_tolerance_s=tolerance)
+    assert len(got) == 120 and [g[1] for g in got] == [min(3 * k, last) for k in range(120)]  # (then the last)
+    with pytest.raises(VideoError, match=rf"truncated: decoding stops at {last / 30:.2f} s of 12.00 s") as e:
+        sampled(cut, blocks, threads=threads, truncation_tolerance_s=0.1)
+    assert threads or "(decoding failed after" in str(e.value)  # (frame threads do not raise FFmpeg's error)
