@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 
-from kbr.curate.download.limiter import DownloadLimiter, LimiterCalls, Limits
+from kbr.curate.download.limiter import DownloadLimiter, LimiterCalls, LimiterGone, Limits
 from kbr.curate.executor import (
     STAGE_RESOURCES,
     ExecutorError,
@@ -43,7 +43,12 @@ def ray_request(want: Resources, largest: dict, gpu_usable: bool) -> tuple[dict,
 
 
 class RayLimiter(LimiterCalls):
-    """The limiter actor seen through the `DownloadLimiter` methods; picklable into tasks."""
+    """The limiter actor seen through the `DownloadLimiter` methods; picklable into tasks.
+
+    The actor is restarted when its process dies (``max_restarts=-1``) and a call it was serving is sent again to
+    the new one (``max_task_retries``, Ray's at-least-once actor calls): the new limiter starts with no slot held
+    and an empty budget. A call that still finds no actor raises `LimiterGone`, as the local client does.
+    """
 
     def __init__(self, actor) -> None:
         self.actor = actor
@@ -51,7 +56,10 @@ class RayLimiter(LimiterCalls):
     def _call(self, method: str, *args):
         import ray
 
-        return ray.get(getattr(self.actor, method).remote(*args))
+        try:
+            return ray.get(getattr(self.actor, method).remote(*args))
+        except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError) as e:
+            raise LimiterGone(f"the run's download limiter stopped ({type(e).__name__})") from None
 
 
 class RayExecutor:
@@ -109,7 +117,7 @@ class RayExecutor:
         import ray
 
         if self._limiter is None:
-            actor = ray.remote(DownloadLimiter).options(num_cpus=0, max_restarts=-1)
+            actor = ray.remote(DownloadLimiter).options(num_cpus=0, max_restarts=-1, max_task_retries=3)
             self._limiter = RayLimiter(actor.remote(self.limits))
         return self._limiter
 

@@ -216,3 +216,56 @@ def test_bad_executor_options_exit_2(tmp_path, videos):
     assert res.exit_code == 2 and "'two' is not a number" in res.output
     res = curate("all", manifest, "--root", tmp_path / "d", "--executor", "ray", "--ray-address", "127.0.0.1:1")
     assert res.exit_code == 2 and "cannot start or reach Ray" in res.output
+
+
+def test_a_killed_limiter_actor_keeps_every_row(tmp_path, server, videos):
+    """The download limiter's actor killed mid-run: Ray restarts it, and the calls it was serving are retried on
+    the new one, so no worker ends in a traceback and every row is in the index (an empty budget: downloads go on)."""
+    manifest = write_manifest(tmp_path / "rk.csv", url_rows(server, {f"k{i}": "v25.mp4" for i in range(4)}))
+    root = tmp_path / "d"
+    cmd = [sys.executable, "-m", "kbr.curate", "download", str(manifest), "--root", str(root), "--retries", "0",
+           "--max-concurrent-downloads", "1", "--limit-rate", "40K", *RAY]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        deadline, killed = time.time() + 180, None
+        while killed is None and time.time() < deadline and proc.poll() is None:
+            if list((root / "rk" / "videos").glob(".tmp-*")):  # a download holds the one slot, the others wait
+                for pid in (int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()):
+                    if "DownloadLimiter" in cmdline(pid):
+                        os.kill(pid, signal.SIGKILL)
+                        killed = pid
+                        break
+            time.sleep(0.05)
+        assert killed is not None, "no limiter actor found while a download ran"
+        _, err = proc.communicate(timeout=400)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert "Traceback" not in err and "RayActorError" not in err, err[-3000:]
+    rows = {r["video_id"]: r for r in tables(root, "rk")[0].to_pylist()}
+    assert sorted(rows) == [f"k{i}" for i in range(4)], rows
+    assert all(r["status"] == "not_extracted" for r in rows.values()), rows  # every download went through
+    assert proc.returncode == 0, err[-3000:]
+
+
+def test_a_limiter_actor_that_stays_dead_is_limiter_gone():
+    """No actor to retry on (it cannot restart): the call raises LimiterGone, the one error the download stage turns
+    into a ``download_error`` line, not Ray's RayActorError."""
+    code = """if True:
+    import ray
+    from kbr.curate.download.limiter import DownloadLimiter, LimiterGone, Limits
+    from kbr.curate.ray_executor import RayLimiter
+    ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False, logging_level="error")
+    actor = ray.remote(DownloadLimiter).options(num_cpus=0, max_restarts=0).remote(Limits())
+    lim = RayLimiter(actor)
+    assert lim.try_acquire("a") == 0
+    ray.kill(actor)
+    try:
+        lim.try_acquire("b")
+    except LimiterGone as e:
+        print("gone:", e)
+    ray.shutdown()
+    """
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "gone: the run's download limiter stopped (" in res.stdout, res.stderr[-3000:]
