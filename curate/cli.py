@@ -41,7 +41,7 @@ BASE = {
     "wait": (Annotated[bool, Opt("--wait", help="when another kbr curate run holds ROOT/<dataset>, wait for it "
                                  "to end instead of exiting 2")], False),
     "verbose": (Annotated[bool, Opt("--verbose", "-v", help="FFmpeg's and PySceneDetect's messages on stderr "
-                                    "(else PySceneDetect's go to ROOT/<dataset>/report/curate.log)")], False),
+                                    "(else they go to ROOT/<dataset>/report/curate.log)")], False),
 }
 EXEC = {
     "executor": (Annotated[str, Opt("--executor", help="where per-video work runs: local (process pool, --jobs) "

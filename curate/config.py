@@ -151,7 +151,7 @@ class CurateConfig:
     ray: RayOptions = field(default_factory=RayOptions)
     force: bool = False  # frames made with other options may be deleted and re-extracted (else: refused)
     wait: bool = False  # another run holds the dataset's lock: wait for it (else: refused)
-    verbose: bool = False  # -v: the decoding libraries' messages on stderr too, not only in report/curate.log
+    verbose: bool = False  # -v: the decoding libraries' messages on stderr, not (only) in report/curate.log
 
     def __post_init__(self) -> None:
         """Check every value; the first problem raises `ConfigError`."""

@@ -37,6 +37,7 @@ from kbr.curate.intrinsics.resolve import default_k
 from kbr.curate.manifest import ManifestRow
 from kbr.curate.ray_executor import RayExecutor
 from kbr.curate.report import stats, write_report
+from kbr.curate.runlog import LOG_NAME, ffmpeg_log
 from kbr.curate.shots.detect import detect_video
 from kbr.curate.state import plans
 from kbr.curate.status import IO_ERROR, OK, RERUN
@@ -305,11 +306,12 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
         if work:
             ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits, cfg.worker_retries, gpu_probe)
             try:
-                for stage in work:
-                    results = STAGE_FUNCTIONS[stage](rows, cfg, ex)
-                    repaired += [{"video_id": r["video_id"], "reason": r["repaired"]} for r in results
-                                 if r.get("repaired")]
-                    disk.update({r["video_id"]: r["error"] for r in results if r["status"] == IO_ERROR})
+                with ffmpeg_log(cfg.data_dir / "report" / LOG_NAME, cfg.verbose):  # FFmpeg's messages: the log
+                    for stage in work:
+                        results = STAGE_FUNCTIONS[stage](rows, cfg, ex)
+                        repaired += [{"video_id": r["video_id"], "reason": r["repaired"]} for r in results
+                                     if r.get("repaired")]
+                        disk.update({r["video_id"]: r["error"] for r in results if r["status"] == IO_ERROR})
             finally:
                 ex.close()
         tables = assemble(rows, cfg, disk)

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from kbr.curate.intrinsics.resolve import default_k
-from kbr.eval.synth.clips import remux, render_clip
+from kbr.eval.synth.clips import damage, remux, render_clip, render_video
 from tests.helpers import REPO, write_manifest
 
 
@@ -36,3 +36,22 @@ def test_library_warnings_go_to_the_log_unless_verbose(tmp_path):
         log = (root / "cribstv_own" / "report" / "curate.log").read_text()
         assert "Timestamps went backwards" in log, log
         assert ("Timestamps went backwards" in res.stderr) == bool(flags), res.stderr[-3000:]
+
+
+def test_ffmpeg_messages_go_to_the_log_unless_verbose(tmp_path):
+    """FFmpeg's own errors on a damaged H.264 clip (``[h264 @ 0x...] Invalid NAL unit size``), which FFmpeg prints on
+    descriptor 2 itself, are in report/curate.log and not between the progress bars; with -v they are on stderr."""
+    src = render_video(tmp_path / "src.mp4", fps=25, duration_s=8, gop=50, size=(320, 180)).path
+    bad = damage(src, tmp_path / "dm.mp4", at=0.5, n_bytes=3000)
+    manifest = write_manifest(tmp_path / "slowtv_dm.csv", [{"video_id": "dm", "path": str(bad),
+                                                           "category": "natural"}])
+    for flags, root in (([], tmp_path / "quiet"), (["-v"], tmp_path / "loud")):
+        res = subprocess.run([sys.executable, "-m", "kbr.curate", "all", str(manifest), "--root", str(root),
+                              "--trim-s", "0", "--keep", "10", "--every", "20", *flags], cwd=REPO,
+                             capture_output=True, text=True, timeout=300)
+        assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-3000:]
+        assert "dm: corrupt" in res.stderr  # the progress and the summary stay on the terminal
+        log = root / "slowtv_dm" / "report" / "curate.log"
+        logged = log.read_text() if log.exists() else ""
+        assert ("[h264 @ 0x" in logged) != bool(flags), logged
+        assert ("[h264 @ 0x" in res.stderr) == bool(flags), res.stderr[-3000:]
