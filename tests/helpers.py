@@ -151,7 +151,11 @@ def kill_worker(proc: subprocess.Popen, video: Path, frames_dir: Path, after_ima
     """
     deadline = time.time() + 300
     while proc.poll() is None and time.time() < deadline:
-        if len(list(frames_dir.rglob("*.jpg"))) >= after_images:
+        try:
+            written = len(list(frames_dir.rglob("*.jpg")))
+        except OSError:  # the folder went while it was listed (a killed run's staging folder swept, or swapped in)
+            written = 0
+        if written >= after_images:
             workers = [p for p in holders(video) if p not in (os.getpid(), proc.pid)]
             if workers:
                 assert marker in cmdline(workers[0]), cmdline(workers[0])
