@@ -18,7 +18,8 @@ from kbr.eval.runner import run_predict, run_score
 app = typer.Typer(help="Score depth models zero-shot: convert -> predict -> score -> table.", no_args_is_help=True,
                   add_completion=False)
 
-Out = Annotated[Path, typer.Option("--out", "-o", help="output file")]
+Out = Annotated[Path, typer.Option("--out", "-o", help="output file (an existing one is refused without --force)")]
+Force = Annotated[bool, typer.Option("--force", help="replace OUT if it exists (else refused, nothing written)")]
 Size = Annotated[str | None, typer.Option("--size", help="network input HxW (default: the dataset's KBR size; for a "
                                           "folder the authors' quickstart rule: 640 wide, or 384 high if portrait)")]
 Protocol = Annotated[str, typer.Option("--protocol", help="kbr: the published KBR pipeline, quirks included; "
@@ -29,6 +30,14 @@ Protocol = Annotated[str, typer.Option("--protocol", help="kbr: the published KB
 def _fail(msg: str) -> typer.Exit:
     typer.echo(f"error: {msg}", err=True)
     return typer.Exit(2)
+
+
+def _free(out: Path, force: bool) -> None:
+    """Refuse an --out that is a folder, or a file that exists unless `force` (before any work: nothing written)."""
+    if out.is_dir():
+        raise _fail(f"--out {out}: a folder; --out names the file to write")
+    if (out.exists() or out.is_symlink()) and not force:
+        raise _fail(f"--out {out} exists: nothing was written (--force replaces it)")
 
 
 def _parse_size(size: str | None) -> tuple[int, int] | None:
@@ -82,20 +91,22 @@ def predict_cmd(
     png_scale: Annotated[float | None, typer.Option("--png-scale", help="the 16-bit PNG's scale: value = png / "
                                                     "scale (default 256, as KITTI: depth to 256 in 1/256 steps)")]
     = None,
-    force: Annotated[bool, typer.Option("--force", help="overwrite --depth-out files that exist (else refused, "
-                                        "nothing written)")] = False,
+    force: Annotated[bool, typer.Option("--force", help="replace OUT and --depth-out files that exist (else "
+                                        "refused, nothing written)")] = False,
 ) -> None:
     """Predict depth for a folder of images (or a targets NPZ's images): writes OUT with 'pred' (N, h, w).
 
     'pred' is the model's scaled disparity at the network input size; `kbr eval score` resizes and aligns it. OUT also holds each image's name ('names') and the checkpoint ('ckpt', 'ckpt_sha256'). --depth-out DIR writes each image's depth at its own size (docs/evaluation.md).
     """  # noqa: E501 (one line: rich rewraps a docstring's lines but keeps its breaks)
     if depth_out is None:
-        given = [f for f, v in (("--depth-format", depth_format), ("--what", what), ("--png-scale", png_scale),
-                                ("--force", force or None)) if v is not None]
+        given = [f for f, v in (("--depth-format", depth_format), ("--what", what), ("--png-scale", png_scale))
+                 if v is not None]
         if given:
             raise _fail(f"{given[0]}: needs --depth-out DIR")
+    hw, lo_hi = _parse_size(size), _parse_range(viz_range)
+    _free(out, force)
     try:
-        run_predict(ckpt, input_, out, _parse_size(size), viz, batch_size, device, _parse_range(viz_range),
+        run_predict(ckpt, input_, out, hw, viz, batch_size, device, lo_hi,
                     depth_out=depth_out, depth_format=depth_format or "png16", what=what or "depth",
                     png_scale=256.0 if png_scale is None else png_scale, force=force)
     except (FileNotFoundError, ValueError) as e:
@@ -149,12 +160,15 @@ def score_cmd(
     fallback: Annotated[str, typer.Option("--fallback", help="a degenerate fit: zero (scale = shift = 0, as the "
                                           "authors) | median (median scaling); flagged in the JSON either way")]
     = "zero",
+    force: Force = False,
 ) -> None:
     """Score predictions: resize -> mask (min, max) -> align -> clip -> metrics per image -> mean.
 
     Progress, with the estimated time left, goes to stderr (plain lines when stderr is not a terminal).
     """
     from kbr.eval.score import EvalWarning
+
+    _free(out, force)
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", EvalWarning)
@@ -247,6 +261,7 @@ def convert_cmd(
     opt: Annotated[list[str] | None, typer.Option("--opt", help="converter option KEY=VALUE, e.g. pass=clean, "
                                                   "camera=CAMERA_01, depth_root=DIR, all_frames=1")] = None,
     protocol: Protocol = DEFAULT_PROTOCOL,
+    force: Force = False,
 ) -> None:
     """Convert an official dataset layout into a targets NPZ (it records the protocol).
 
@@ -254,6 +269,7 @@ def convert_cmd(
     """  # noqa: E501 (one line: rich rewraps a docstring's lines but keeps its breaks)
     from kbr.eval.datasets import MissingDataset, convert
 
+    _free(out, force)
     options = {}
     for item in opt or []:
         key, sep, value = item.partition("=")

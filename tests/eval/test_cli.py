@@ -168,7 +168,7 @@ def test_predict_help_and_device_default(tmp_path, targets, tiny_model):
     assert "[default: auto]" in text  # the same default as `kbr train fit`
     code, out = kbr("eval", "predict", tiny_model, targets, "--out", tmp_path / "p.npz", "--size", "32x64")
     assert code == 0, out  # auto: the CPU here
-    code, out = kbr("eval", "predict", tiny_model, targets, "--out", tmp_path / "p.npz", "--device", "tpu")
+    code, out = kbr("eval", "predict", tiny_model, targets, "--out", tmp_path / "p2.npz", "--device", "tpu")
     assert code == 2 and out.strip().splitlines() == ["error: --device 'tpu': choose auto, cpu or cuda[:N]"]
 
 
@@ -192,8 +192,8 @@ def test_nyud_crop_follows_the_protocol(tmp_path):
     save_targets(tmp_path / "nyud.npz", depth, np.eye(3), dataset="nyud")
     n = {}
     for protocol in ("kbr", "corrected"):
-        code, out = kbr("eval", "score", tmp_path / "p.npz", tmp_path / "nyud.npz", "--out", tmp_path / "m.json",
-                        "--protocol", protocol)
+        code, out = kbr("eval", "score", tmp_path / "p.npz", tmp_path / "nyud.npz", "--force", "--out",
+                        tmp_path / "m.json", "--protocol", protocol)
         assert code == 0, out
         res = json.loads((tmp_path / "m.json").read_text())
         n[protocol] = (res["config"]["crop"], res["per_image"][0]["n_pixels"])
@@ -219,7 +219,7 @@ def test_syns_edge_metrics(tmp_path):
     res = {}
     for name in ("exact", "blur"):
         for protocol in ("kbr", "corrected"):
-            code, out = kbr("eval", "score", tmp_path / f"{name}.npz", tmp_path / "syns.npz", "--out",
+            code, out = kbr("eval", "score", tmp_path / f"{name}.npz", tmp_path / "syns.npz", "--force", "--out",
                             tmp_path / "m.json", "--protocol", protocol)
             assert code == 0, out
             res[name, protocol] = json.loads((tmp_path / "m.json").read_text())
@@ -234,3 +234,24 @@ def test_syns_edge_metrics(tmp_path):
     assert fixed_item["edge_scale"] == fixed_item["scale"]
     # kbr counts the directional accuracy over every pixel, corrected over the valid ones (all valid here)
     assert res["exact", "kbr"]["metrics"]["dir_acc"] == res["exact", "corrected"]["metrics"]["dir_acc"] == 100
+
+
+def test_eval_never_replaces_a_file_without_force(tmp_path, scene, targets, tiny_model):
+    """predict, score and convert refuse an --out that exists (a user's metrics.json, a manifest, a split list)
+    in one line, before any work, and leave it as it was; --force replaces it; a folder is refused either way."""
+    _, depth, K = scene
+    save_preds(tmp_path / "p.npz", 2.0 / depth + 0.3)
+    save_targets(tmp_path / "t.npz", depth, K, dataset="mine")
+    mine = tmp_path / "mine.txt"
+    for cmd in (["eval", "score", tmp_path / "p.npz", tmp_path / "t.npz"], ["eval", "predict", tiny_model, targets],
+                ["eval", "convert", "rgbd", tmp_path / "nowhere"]):
+        mine.write_text("the user's own file\n")
+        code, out = kbr(*cmd, "--out", mine)
+        assert code == 2 and out.strip().splitlines() == [
+            f"error: --out {mine} exists: nothing was written (--force replaces it)"], (cmd, out)
+        assert mine.read_text() == "the user's own file\n"
+        code, out = kbr(*cmd, "--out", tmp_path, "--force")
+        assert code == 2 and "a folder; --out names the file to write" in out, (cmd, out)
+    code, out = kbr("eval", "score", tmp_path / "p.npz", tmp_path / "t.npz", "--out", mine, "--force")
+    assert code == 0, out
+    assert json.loads(mine.read_text())["dataset"] == "mine"
