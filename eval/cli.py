@@ -91,8 +91,8 @@ def predict_cmd(
     png_scale: Annotated[float | None, typer.Option("--png-scale", help="the 16-bit PNG's scale: value = png / "
                                                     "scale (default 256, as KITTI: depth to 256 in 1/256 steps)")]
     = None,
-    force: Annotated[bool, typer.Option("--force", help="replace OUT and --depth-out files that exist (else "
-                                        "refused, nothing written)")] = False,
+    force: Annotated[bool, typer.Option("--force", help="replace OUT, --depth-out and --viz files that exist "
+                                        "(else refused, nothing written)")] = False,
 ) -> None:
     """Predict depth for a folder of images (or a targets NPZ's images): writes OUT with 'pred' (N, h, w).
 

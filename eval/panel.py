@@ -139,6 +139,7 @@ def write_panels(folder: Path, images: Iterable, pred, names: Sequence[str] | No
         depth = None if depths is None else (depths.item(i)[0] if isinstance(depths, Targets) else depths[i])
         row = panel_row(read_image(src), pred[i], depth, cfg, cmap, vmin, vmax)
         path = folder / f"{names[i] if names is not None else f'{i:05d}'}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)  # (a name may keep its sub-folder)
         Image.fromarray(row).save(path)
         written.append(path)
     return written

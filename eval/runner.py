@@ -116,7 +116,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
             to the size they were trained at (``data.size``); a model of ``kbr train export`` takes every image at
             the input size it records (``eval.sizes.export_record``). Mixed sizes are saved padded with ``shape``
             (``eval.predict.save_preds``); ``size`` in the NPZ is (2,) or, mixed, (N, 2).
-        viz: if given, write a labelled panel PNG per image into this folder (``eval.panel.write_panels``): input |
+        viz: if given, write a labelled panel PNG per image into this folder (``eval.panel.write_panels``), named as
+            the ``depth_out`` files for a folder of images and ``00000.png``, ... for a targets NPZ: input |
             prediction | colour bar, and for a targets NPZ input | aligned prediction | ground truth | bar | AbsRel
             error | bar.
         batch_size: images per forward pass.
@@ -129,7 +130,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         depth_format: ``png16`` (uint16 ``value * png_scale``), ``npy`` (float32) or ``both``.
         what: ``depth`` (``1 / disparity``) or ``disparity``, both up to scale.
         png_scale: the 16-bit PNG's scale (256, as KITTI's).
-        force: overwrite existing ``depth_out`` files; without it an existing one is refused before the model runs.
+        force: overwrite existing ``depth_out`` and ``viz`` files; without it an existing one is refused before the
+            model runs.
 
     The NPZ holds ``pred``, ``size`` (and ``shape`` when mixed) and the provenance: ``names`` (N,) str (``_inputs``),
     ``ckpt`` (the model's absolute path) and ``ckpt_sha256``.
@@ -164,6 +166,15 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         except ValueError as e:
             raise ValueError(f"{input_}: {e}") from None
         check_free([p for ps in takeaway_paths(depth_out, stems, depth_format) for p in ps], force)
+    if viz is not None:  # a folder's panels are named as the depth files are (sub-folders kept, no two alike)
+        if targets is None:
+            try:
+                names = [s.as_posix() for s in (stems or takeaway_stems(image_names, sources))]
+            except ValueError as e:
+                raise ValueError(f"{input_}: {e}") from None
+        if Path(viz).exists() and not Path(viz).is_dir():
+            raise ValueError(f"{viz}: not a folder (--viz)")
+        check_free([Path(viz) / f"{n}.png" for n in names], force, "--viz")
     resample = "pil" if targets is not None else "torch"
     exported = export_record(ckpt) if Path(ckpt).is_file() else None
     if exported is not None:  # a model of `kbr train export`: traced at one input size

@@ -84,17 +84,17 @@ def takeaway_paths(folder: Path, stems: Sequence[Path], fmt: str) -> list[list[P
     return [[Path(folder) / f"{stem}{s}" for s in suffixes] for stem in stems]
 
 
-def check_free(paths: Iterable[Path], force: bool) -> None:
+def check_free(paths: Iterable[Path], force: bool, option: str = "--depth-out") -> None:
     """Refuse to overwrite a file the user has (the house rule: ``--force`` replaces it).
 
     Raises:
-        ValueError: ``<path>: exists already: choose another --depth-out, or --force to overwrite it``.
+        ValueError: ``<path>: exists already: choose another <option>, or --force to overwrite it``.
     """
     for p in paths:
         if p.is_dir():
-            raise ValueError(f"{p}: is a folder, not a file --depth-out can write")
+            raise ValueError(f"{p}: is a folder, not a file {option} can write")
         if p.exists() and not force:
-            raise ValueError(f"{p}: exists already: choose another --depth-out, or --force to overwrite it")
+            raise ValueError(f"{p}: exists already: choose another {option}, or --force to overwrite it")
 
 
 def image_size(src) -> tuple[int, int]:

@@ -203,3 +203,32 @@ def test_predict_viz_on_targets_draws_panels_with_the_ground_truth(tmp_path, tin
     h, w = depth.shape[1:]
     with Image.open(pngs[0]) as im:  # input | prediction | ground truth | bar | error | bar, under a label strip
         assert im.size == (4 * w + 2 * 64, h + 16)
+
+
+def test_predict_viz_panels_never_collide_or_replace(tmp_path, tiny_model, scene_dir):
+    """--viz names a folder's panels as its depth files: a.png and a.jpg side by side are refused (both would
+    write a.png, the second over the first), and a panel that exists is refused before the model runs."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from kbr.cli import app
+
+    src = tmp_path / "imgs"
+    src.mkdir()
+    first = sorted(scene_dir[0].iterdir())[0]
+    shutil.copy(first, src / "a.png")
+    Image.open(first).convert("RGB").save(src / "a.jpg")
+    res = CliRunner().invoke(app, ["eval", "predict", str(tiny_model), str(src), "--out", str(tmp_path / "p.npz"),
+                                   "--viz", str(tmp_path / "viz")])
+    assert res.exit_code == 2 and "would both write a.*" in res.output, res.output
+    assert not (tmp_path / "viz").exists() and not (tmp_path / "p.npz").exists()
+    (src / "a.jpg").rename(src / "b.jpg")
+    args = ["eval", "predict", str(tiny_model), str(src), "--viz", str(tmp_path / "viz")]
+    assert CliRunner().invoke(app, [*args, "--out", str(tmp_path / "p.npz")]).exit_code == 0
+    assert sorted(p.name for p in (tmp_path / "viz").iterdir()) == ["a.png", "b.png"]
+    before = (tmp_path / "viz" / "a.png").read_bytes()
+    res = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "p2.npz")])
+    assert res.exit_code == 2 and "viz/a.png: exists already: choose another --viz, or --force" in res.output
+    assert not (tmp_path / "p2.npz").exists() and (tmp_path / "viz" / "a.png").read_bytes() == before
+    assert CliRunner().invoke(app, [*args, "--out", str(tmp_path / "p2.npz"), "--force"]).exit_code == 0
