@@ -76,8 +76,13 @@ def ffmpeg_log(path: Path | None, verbose: bool = False) -> Iterator[None]:
             log_fd = None
     old_stderr = sys.stderr
     if log_fd is not None:
-        sys.stderr.flush()
-        saved = os.dup(2)
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError, AttributeError):  # no descriptor 2 (``2>&-``) or no stderr: nothing to move
+            os.close(log_fd)
+            log_fd = None
+    if log_fd is not None:
         if _fileno(old_stderr) == 2:
             sys.stderr = os.fdopen(os.dup(saved), "w", buffering=1, encoding=old_stderr.encoding,
                                    errors=old_stderr.errors)

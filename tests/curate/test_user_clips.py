@@ -55,3 +55,17 @@ def test_ffmpeg_messages_go_to_the_log_unless_verbose(tmp_path):
         logged = log.read_text() if log.exists() else ""
         assert ("[h264 @ 0x" in logged) != bool(flags), logged
         assert ("[h264 @ 0x" in res.stderr) == bool(flags), res.stderr[-3000:]
+
+
+def test_a_run_with_stderr_closed_still_curates(tmp_path):
+    """``2>&-`` (a job started with no stderr): nothing to point at the log, so FFmpeg's messages are dropped and the
+    run goes on, exit 0, index written."""
+    import shlex
+
+    clip = render_video(tmp_path / "c.mp4", fps=25, duration_s=4, gop=25).path
+    manifest = write_manifest(tmp_path / "slowtv_c.csv", [{"video_id": "c", "path": str(clip), "category": "natural"}])
+    cmd = shlex.join([sys.executable, "-m", "kbr.curate", "all", str(manifest), "--root", str(tmp_path / "d"),
+                      "--trim-s", "0", "--keep", "10", "--every", "20", "--split-gap", "1"])
+    res = subprocess.run(["sh", "-c", f"{cmd} 2>&-"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout[-3000:]
+    assert (tmp_path / "d" / "slowtv_c" / "index" / "frames.parquet").exists()
