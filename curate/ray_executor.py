@@ -59,7 +59,7 @@ class RayLimiter(LimiterCalls):
         try:
             return ray.get(getattr(self.actor, method).remote(*args))
         except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError) as e:
-            raise LimiterGone(f"the run's download limiter stopped ({type(e).__name__})") from None
+            raise LimiterGone.after(e) from None
 
 
 class RayExecutor:

@@ -82,12 +82,12 @@ def ffmpeg_log(path: Path | None, verbose: bool = False) -> Iterator[None]:
         except (OSError, ValueError, AttributeError):  # no descriptor 2 (``2>&-``) or no stderr: nothing to move
             os.close(log_fd)
             log_fd = None
-    if log_fd is not None:
-        if _fileno(old_stderr) == 2:
-            sys.stderr = os.fdopen(os.dup(saved), "w", buffering=1, encoding=old_stderr.encoding,
-                                   errors=old_stderr.errors)
-        os.dup2(log_fd, 2)
-        os.close(log_fd)
+        else:
+            if _fileno(old_stderr) == 2:
+                sys.stderr = os.fdopen(os.dup(saved), "w", buffering=1, encoding=old_stderr.encoding,
+                                       errors=old_stderr.errors)
+            os.dup2(log_fd, 2)
+            os.close(log_fd)
     if verbose or log_fd is not None:
         av.logging.restore_default_callback()
         av.logging.set_libav_level(av.logging.WARNING)

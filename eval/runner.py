@@ -59,6 +59,9 @@ def _progress(total: int, desc: str, unit: str = "images"):
 def _inputs(input_: Path):
     """(sources, viz names, targets or None, image names) for a folder of images or a targets NPZ.
 
+    A targets NPZ's panels are numbered (``00000``, ...); a folder's are named by ``run_predict`` after its depth
+    files (``eval.takeaway.takeaway_stems``, which refuses two images of one stem), so its viz names are None.
+
     The image names, stored in the predictions NPZ as ``names``, are what identifies each image to a user: a folder's
     file names (relative to it), a targets NPZ's image paths as it lists them (relative to its folder, or absolute),
     or ``00000``, ``00001``, ... for a targets NPZ holding pixels.
@@ -68,7 +71,7 @@ def _inputs(input_: Path):
 
     if input_.is_dir():
         files = list_images(input_)
-        return files, [p.stem for p in files], None, [p.name for p in files]
+        return files, None, None, [p.name for p in files]
     if input_.suffix == ".npz":
         t = load_targets(input_)
         if t.images is None:
@@ -167,7 +170,7 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
             raise ValueError(f"{input_}: {e}") from None
         check_free([p for ps in takeaway_paths(depth_out, stems, depth_format) for p in ps], force)
     if viz is not None:  # a folder's panels are named as the depth files are (sub-folders kept, no two alike)
-        if targets is None:
+        if names is None:
             try:
                 names = [s.as_posix() for s in (stems or takeaway_stems(image_names, sources))]
             except ValueError as e:

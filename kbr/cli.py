@@ -42,9 +42,8 @@ def _load(name: str):
             raise  # our own bug, not a missing extra
         holder.command(name, help=f"{GROUPS[name]} (not installed)", context_settings={
             "allow_extra_args": True, "ignore_unknown_options": True})(_missing(name, e.name or "?"))
-    else:
-        holder.add_typer(sub, name=name, help=GROUPS[name])
-    holder.command("_", hidden=True)(lambda: None)  # (a second command, so that typer makes a group)
+        return typer.main.get_command(holder)  # (one command: typer gives it as it is)
+    holder.add_typer(sub, name=name, help=GROUPS[name])
     return typer.main.get_command(holder).commands[name]
 
 
@@ -66,8 +65,8 @@ app = typer.Typer(cls=_Groups, help="kbr: curate SlowTV/CribsTV, train KBR-style
 
 
 @app.callback()
-def _root() -> None:
-    """kbr: curate SlowTV/CribsTV, train KBR-style depth models, evaluate them zero-shot."""
+def _root() -> None:  # (a callback, so that typer makes the root a group before any group is loaded)
+    pass
 
 
 def main() -> None:

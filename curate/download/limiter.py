@@ -123,7 +123,12 @@ class DownloadLimiter:
 
 
 class LimiterGone(RuntimeError):
-    """The run's shared limiter cannot be reached any more (its helper process died)."""
+    """The run's shared limiter cannot be reached any more (its helper process or actor died)."""
+
+    @classmethod
+    def after(cls, e: BaseException) -> LimiterGone:
+        """The error a handle raises for `e`, the failure of its call to the limiter."""
+        return cls(f"the run's download limiter stopped ({type(e).__name__})")
 
 
 _GONE = (OSError, EOFError, ValueError)  # a refused or broken connection; a closed one (ValueError)
@@ -191,7 +196,7 @@ class LimiterClient(LimiterCalls):
                 self._proxy = AutoProxy(self._token, "pickle", authkey=current_process().authkey, incref=False)
             return self._proxy._callmethod(name, args)
         except _GONE as e:
-            raise LimiterGone(f"the run's download limiter stopped ({type(e).__name__})") from None
+            raise LimiterGone.after(e) from None
 
 
 @contextmanager

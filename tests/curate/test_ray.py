@@ -253,6 +253,7 @@ def test_a_limiter_actor_that_stays_dead_is_limiter_gone():
     """No actor to retry on (it cannot restart): the call raises LimiterGone, the one error the download stage turns
     into a ``download_error`` line, not Ray's RayActorError."""
     code = """if True:
+    import time
     import ray
     from kbr.curate.download.limiter import DownloadLimiter, LimiterGone, Limits
     from kbr.curate.ray_executor import RayLimiter
@@ -260,11 +261,15 @@ def test_a_limiter_actor_that_stays_dead_is_limiter_gone():
     actor = ray.remote(DownloadLimiter).options(num_cpus=0, max_restarts=0).remote(Limits())
     lim = RayLimiter(actor)
     assert lim.try_acquire("a") == 0
-    ray.kill(actor)
-    try:
-        lim.try_acquire("b")
-    except LimiterGone as e:
-        print("gone:", e)
+    ray.kill(actor)  # (asynchronous: a call or two may still reach the actor)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            lim.try_acquire("b")
+        except LimiterGone as e:
+            print("gone:", e)
+            break
+        time.sleep(0.1)
     ray.shutdown()
     """
     res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
