@@ -157,7 +157,7 @@ def verify(out_dir: Path, root: Path, done: dict | None = None) -> tuple[pa.Tabl
 
 def _encode(frame, path: Path, params: FrameParams) -> None:
     """RGB-convert, turn upright (display rotation) and encode one frame (in a worker thread, beside the decoder)."""
-    img = upright(frame)
+    img = upright(frame, padded=params.image_format != "png")  # (JPEG writes RGBX as RGB: no copy needed)
     tmp = tmp_name(path)
     if params.image_format == "png":
         img.save(tmp, format="PNG", compress_level=params.png_compress_level)

@@ -66,19 +66,31 @@ def quarter_turns(rotation: float | None) -> int:
     return round((rotation or 0) / 90) % 4
 
 
-def upright(frame: av.VideoFrame):
+def upright(frame: av.VideoFrame, *, padded: bool = False):
     """The frame as a PIL image, turned the way a player shows it (its display matrix's rotation).
 
-    The pixels are PyAV's ``to_image()``'s (the same swscale conversion to rgb24), but taken through
-    ``to_ndarray``: ``to_image`` copies row by row and then once more while holding the GIL, which with
-    the JPEG threads beside the decoder made the frame stage 1.9x slower (bench/extract.py).
+    The pixels are PyAV's ``to_image()``'s: swscale's conversion to RGB, asked for as ``rgb0`` (RGB and a pad
+    byte), which is the layout Pillow keeps an RGB image in, so the image is mapped on the converted plane
+    instead of being unpacked from 3 bytes a pixel (``to_image`` copies row by row and then once more while
+    holding the GIL; ``Image.fromarray`` of an rgb24 array unpacks every pixel). For 1280x720 H.264 frames the
+    conversion and the JPEG encoding cost 3.1 ms a frame this way against 4.7 ms through ``fromarray``, and the
+    JPEG files are byte for byte the same (bench/extract.py, tests/curate/test_footage_formats.py).
+
+    Args:
+        frame: a decoded frame.
+        padded: give the ``RGBX`` image as it is (Pillow's JPEG encoder writes it as the same RGB file); by
+            default it is converted to an ``RGB`` image (PNG takes no RGBX).
     """
     from PIL import Image
 
-    img = Image.fromarray(frame.to_ndarray(format="rgb24"))
+    rgb = frame.reformat(format="rgb0")
+    plane = rgb.planes[0]  # (the image keeps the plane, and so the converted frame, alive)
+    img = Image.frombuffer("RGBX", (rgb.width, rgb.height), plane, "raw", "RGBX", plane.line_size, 1)
     turns = quarter_turns(frame.rotation)
-    return img.transpose((None, Image.Transpose.ROTATE_90, Image.Transpose.ROTATE_180,
-                          Image.Transpose.ROTATE_270)[turns]) if turns else img
+    if turns:
+        img = img.transpose((None, Image.Transpose.ROTATE_90, Image.Transpose.ROTATE_180,
+                             Image.Transpose.ROTATE_270)[turns])
+    return img if padded else img.convert("RGB")
 
 
 def upright_size(frame: av.VideoFrame) -> tuple[int, int]:

@@ -10,6 +10,7 @@ working.
 
 from __future__ import annotations
 
+import gc
 import importlib
 
 import typer
@@ -70,5 +71,16 @@ def _root() -> None:  # (a callback, so that typer makes the root a group before
 
 
 def main() -> None:
-    """Run the ``kbr`` command line."""
-    app()
+    """Run the ``kbr`` command line.
+
+    When the command is done, every object still tracked by the garbage collector is frozen
+    (`gc.freeze`), so the interpreter's collections at exit skip them: with numpy, PyAV, pyarrow,
+    pydantic and rich loaded that saves 60-90 ms of a short ``kbr curate all`` (bench/extract.py).
+    Everything else about the exit is as before: ``atexit`` handlers (logging, multiprocessing, Ray)
+    still run, threads are still joined and objects without a reference cycle are still freed. The
+    commands close their files themselves, so none is left for a collection to finish.
+    """
+    try:
+        app()
+    finally:
+        gc.freeze()

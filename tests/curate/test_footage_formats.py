@@ -2,6 +2,7 @@
 frame rates, damaged files and timestamps that go back (see test_footage.py for the fixtures' ground truth)."""
 
 
+import io
 import json
 from fractions import Fraction
 
@@ -64,7 +65,14 @@ PIXEL_FORMATS = {  # file: render_clip arguments; each decodes to another pixel 
     "x264_420.mp4": {}, "x264_444.mp4": {"pix_fmt": "yuv444p"}, "x264_10bit.mkv": {"pix_fmt": "yuv420p10le"},
     "odd.mp4": {"size": (322, 182)}, "mjpeg.avi": {"codec": "mjpeg"}, "odd_mjpeg.avi": {"codec": "mjpeg",
     "size": (321, 181)}, "mpeg4.avi": {"codec": "mpeg4", "bframes": 2}, "cinepak.avi": {"codec": "cinepak"},
+    "x264_720p.mp4": {"size": (1280, 720)},  # (wide enough for swscale's SIMD conversion)
 }
+
+
+def _jpeg(img: Image.Image) -> bytes:
+    buf = io.BytesIO()
+    img.save(buf, format="JPEG", quality=95)
+    return buf.getvalue()
 
 
 @pytest.mark.parametrize("file", list(PIXEL_FORMATS))
@@ -75,9 +83,11 @@ def test_upright_gives_pyav_to_image_pixels(tmp_path, file):
         frames = list(c.decode(c.streams.video[0]))
     assert frames
     for f in frames:
-        img = upright(f)
+        img, ref = upright(f), f.to_image()
         assert img.mode == "RGB" and img.size == (f.width, f.height)
-        assert np.array_equal(np.asarray(img), np.asarray(f.to_image())), (file, f.format.name)
+        assert np.array_equal(np.asarray(img), np.asarray(ref)), (file, f.format.name)
+        padded = upright(f, padded=True)  # what the frame stage encodes as JPEG: the same file as to_image's
+        assert padded.mode == "RGBX" and _jpeg(padded) == _jpeg(ref), (file, f.format.name)
 
 
 @pytest.mark.parametrize("rotation", [-90, 90, 180])
