@@ -69,3 +69,27 @@ def test_a_run_with_stderr_closed_still_curates(tmp_path):
     res = subprocess.run(["sh", "-c", f"{cmd} 2>&-"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout[-3000:]
     assert (tmp_path / "d" / "slowtv_c" / "index" / "frames.parquet").exists()
+
+
+def test_verify_repair_logs_ffmpeg_messages(tmp_path):
+    """``verify --repair`` re-extracts a video as ``all`` does, so FFmpeg's messages on a clip with a damaged
+    stretch (still ``ok``: ``[h264 @ 0x...]``) go to report/curate.log there too, not to the terminal."""
+    src = render_video(tmp_path / "src.mp4", fps=25, duration_s=8, gop=50, size=(320, 180)).path
+    bad = damage(src, tmp_path / "dm.mp4", at=0.3, n_bytes=300)
+    manifest = write_manifest(tmp_path / "slowtv_dm.csv", [{"video_id": "dm", "path": str(bad),
+                                                           "category": "natural"}])
+    kbr = [sys.executable, "-m", "kbr.curate"]
+    res = subprocess.run([*kbr, "all", str(manifest), "--root", str(tmp_path / "d"), "--trim-s", "0", "--keep", "10",
+                          "--every", "20", "--split-gap", "1"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    data = tmp_path / "d" / "slowtv_dm"
+    assert res.returncode == 0, res.stderr[-3000:]
+    log = data / "report" / "curate.log"
+    assert "[h264 @ 0x" in log.read_text()  # the fixture makes FFmpeg speak
+    log.unlink()
+    image = sorted((data / "frames" / "dm").rglob("*.jpg"))[3]
+    image.write_bytes(image.read_bytes()[:200])  # a cut image: verify marks the video, --repair redoes it
+    res = subprocess.run([*kbr, "verify", str(data), "--repair"], cwd=REPO, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0 and "dm: repaired" in res.stdout, res.stdout + res.stderr
+    assert "[h264 @ 0x" not in res.stdout + res.stderr
+    assert "[h264 @ 0x" in (log.read_text() if log.exists() else ""), "FFmpeg's messages were not logged"
