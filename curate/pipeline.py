@@ -304,9 +304,11 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
             console.print(f"--jobs {cfg.jobs}: {n} worker process{'es' if n > 1 else ''} ({len(rows)} videos, "
                           f"{usable_cpus()} CPUs here)", highlight=False)
         if work:
-            ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits, cfg.worker_retries, gpu_probe)
+            log = cfg.data_dir / "report" / LOG_NAME
+            ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits, cfg.worker_retries, gpu_probe,
+                               log=log, verbose=cfg.verbose)
             try:
-                with ffmpeg_log(cfg.data_dir / "report" / LOG_NAME, cfg.verbose):  # FFmpeg's messages: the log
+                with ffmpeg_log(log, cfg.verbose):  # FFmpeg's messages: the log
                     for stage in work:
                         results = STAGE_FUNCTIONS[stage](rows, cfg, ex)
                         repaired += [{"video_id": r["video_id"], "reason": r["repaired"]} for r in results
@@ -334,7 +336,8 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
 
 
 def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits, retries: int = 3,
-                  gpu_probe: Callable[[], bool] | None = None) -> Executor:
+                  gpu_probe: Callable[[], bool] | None = None, log: Path | None = None,
+                  verbose: bool = False) -> Executor:
     """The executor a run asked for.
 
     Args:
@@ -345,6 +348,8 @@ def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits,
         retries: re-runs of a task whose worker died.
         gpu_probe: Ray: says whether a stage asking for ``gpus="auto"`` can use one (the intrinsics stage
             passes "pycolmap is a CUDA build"); None: never.
+        log, verbose: Ray: where each task puts FFmpeg's messages, or on stderr (`verbose`); local workers
+            inherit the run's descriptor 2 from `ffmpeg_log` instead.
 
     Raises:
         ExecutorError: an unknown `kind`, or Ray cannot start.
@@ -352,5 +357,5 @@ def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits,
     if kind == "local":
         return LocalExecutor(jobs, limits, retries)
     if kind == "ray":
-        return RayExecutor(ray_options, limits, retries=retries, gpu_probe=gpu_probe)
+        return RayExecutor(ray_options, limits, retries=retries, gpu_probe=gpu_probe, log=log, verbose=verbose)
     raise ExecutorError(f"--executor {kind!r}: choose local or ray")

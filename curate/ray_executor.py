@@ -10,6 +10,7 @@ temporary name and rename, exactly as locally. This module is the only one that 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 from kbr.curate.download.limiter import DownloadLimiter, LimiterCalls, LimiterGone, Limits
 from kbr.curate.executor import (
@@ -23,6 +24,7 @@ from kbr.curate.executor import (
     lost_row,
     raised_row,
 )
+from kbr.curate.runlog import ffmpeg_log
 from kbr.curate.status import StageResult
 
 
@@ -68,12 +70,14 @@ class RayExecutor:
     name = "ray"
 
     def __init__(self, options: RayOptions, limits: Limits | None = None, gpu_usable: bool | None = None,
-                 retries: int = 3, gpu_probe: Callable[[], bool] | None = None) -> None:
+                 retries: int = 3, gpu_probe: Callable[[], bool] | None = None, log: Path | None = None,
+                 verbose: bool = False) -> None:
         try:
             import ray
         except ImportError:
             raise ExecutorError("--executor ray needs Ray: pip install 'kbr[ray]'") from None
         self.options = options
+        self.log, self.verbose = log, verbose  # where each task puts FFmpeg's messages (`_logged`)
         self.limits = limits or Limits()
         self.retries = retries
         self._owned = not ray.is_initialized()
@@ -83,7 +87,7 @@ class RayExecutor:
                 "address": "local", "num_cpus": options.num_cpus, "include_dashboard": False}
             try:
                 _reachable(options.address)
-                ray.init(**kwargs, log_to_driver=False, logging_level="warning", configure_logging=True)
+                ray.init(**kwargs, log_to_driver=verbose, logging_level="warning", configure_logging=True)
             except Exception as e:  # ConnectionError, a version mismatch with the cluster, ...
                 raise ExecutorError(f"--executor ray: cannot start or reach Ray ({options.address or 'local'}): "
                                     f"{type(e).__name__}: {e}".splitlines()[0]) from None
@@ -125,10 +129,11 @@ class RayExecutor:
         """Yield ``(task index, result)`` as tasks finish (see `Executor.map`)."""
         import ray
 
-        if fn not in self._remote:
-            self._remote[fn] = ray.remote(fn)
+        if _logged not in self._remote:
+            self._remote[_logged] = ray.remote(_logged)
         opts = self.request(stage)
-        refs = {self._remote[fn].options(**opts, name=f"{stage}:{t.video_id}").remote(t): i
+        refs = {self._remote[_logged].options(**opts, name=f"{stage}:{t.video_id}").remote(fn, t, self.log,
+                                                                                        self.verbose): i
                 for i, t in enumerate(tasks)}
         pending = list(refs)
         while pending:
@@ -151,6 +156,17 @@ class RayExecutor:
             self._limiter = None
         if self._owned and ray.is_initialized():
             ray.shutdown()
+
+
+def _logged(fn: Callable[[T], StageResult], task: T, log: Path | None, verbose: bool) -> StageResult:
+    """Run one task in a Ray worker with FFmpeg's messages in the run's log `log` (on stderr when `verbose`).
+
+    A Ray worker is not forked from the run, so it does not inherit the descriptor 2 that `ffmpeg_log` points
+    at the log around the run's stages: each task points its own there while it works, and puts it back after.
+    With ``-v`` the workers' stderr is sent to the driver's terminal (``log_to_driver``).
+    """
+    with ffmpeg_log(log, verbose):
+        return fn(task)
 
 
 def _reachable(address: str | None, timeout_s: float = 10.0) -> None:

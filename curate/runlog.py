@@ -61,7 +61,7 @@ def ffmpeg_log(path: Path | None, verbose: bool = False) -> Iterator[None]:
     and Python's `sys.stderr`, when it wrote to descriptor 2, is moved to a copy of the terminal's, so the progress
     bars and error lines stay on the terminal and only what C code prints goes to the log. Worker processes forked
     in the block inherit both. Outside the block PyAV's default holds again: FFmpeg prints nothing. (Ray workers
-    are not forked from the run: their FFmpeg messages are not printed.)
+    are not forked from the run: each Ray task enters the block itself, `curate.ray_executor._logged`.)
     """
     import av.logging
 

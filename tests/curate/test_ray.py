@@ -274,3 +274,21 @@ def test_a_limiter_actor_that_stays_dead_is_limiter_gone():
     """
     res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "gone: the run's download limiter stopped (" in res.stdout, res.stderr[-3000:]
+
+
+def test_ray_workers_log_ffmpeg_messages(tmp_path):
+    """A Ray worker is not the run's child, so it does not inherit the run's descriptor 2: each task points its own
+    at report/curate.log, and FFmpeg's messages on a clip with a damaged stretch (still ``ok``) are logged there
+    and kept off the terminal, as under the local executor."""
+    from kbr.eval.synth.clips import damage, render_video
+
+    src = render_video(tmp_path / "src.mp4", fps=25, duration_s=8, gop=50, size=(320, 180)).path
+    bad = damage(src, tmp_path / "dm.mp4", at=0.3, n_bytes=300)
+    manifest = write_manifest(tmp_path / "slowtv_dm.csv", [{"video_id": "dm", "path": str(bad),
+                                                           "category": "natural"}])
+    res = ray_curate("all", manifest, "--root", tmp_path / "d", "--trim-s", "0", "--keep", "10", "--every", "20",
+                     "--split-gap", "1", *RAY)
+    assert res.returncode == 0 and "dm: ok" in res.stderr, res.stderr[-3000:]
+    assert "[h264 @ 0x" not in res.stdout + res.stderr
+    log = tmp_path / "d" / "slowtv_dm" / "report" / "curate.log"
+    assert "[h264 @ 0x" in (log.read_text() if log.exists() else ""), "FFmpeg's messages were not logged"
