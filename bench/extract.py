@@ -12,8 +12,8 @@
 
 The methods take turns, repetition by repetition, so a load on a shared machine weighs on all alike; each
 figure is the median of the repetitions, with their spread (lowest-highest) beside it, and each ratio is the
-median of the per-repetition ratios with its spread. Prints a/c, d/c, d/c1, b/a and bytes per kept frame. Needs an
-``ffmpeg`` binary for (b) (``apt-get install ffmpeg``).
+median of the per-repetition ratios with its spread. Prints a/c, d/c (also as the ratio of the two methods'
+fastest runs), d/c1, b/a and bytes per kept frame. Needs an ``ffmpeg`` binary for (b) (``apt-get install ffmpeg``).
 Run: ``.venv/bin/python bench/extract.py [--duration 60] [--fps 30] [--reps 5]``.
 """
 
@@ -144,6 +144,8 @@ def main() -> None:
             print(f"a/c = {ratio('a', 'c')}  (target <= 1.3)")
         if "d" in times:
             print(f"d/c = {ratio('d', 'c')}  (the whole command / the decode floor; target < 1.3)")
+            print(f"d/c of the fastest runs = {min(times['d']) / min(times['c']):.2f}  (each method's quickest "
+                  "run: what a load elsewhere on the machine added the least to)")
         if "d" in times and "c1" in times:
             print(f"d/c1 = {ratio('d', 'c1')}  (the whole command / the slice-threaded decode floor)")
         if "a_ft" in times and "a" in times:
