@@ -348,8 +348,9 @@ def make_executor(kind: str, jobs: int, ray_options: RayOptions, limits: Limits,
         retries: re-runs of a task whose worker died.
         gpu_probe: Ray: says whether a stage asking for ``gpus="auto"`` can use one (the intrinsics stage
             passes "pycolmap is a CUDA build"); None: never.
-        log, verbose: Ray: where each task puts FFmpeg's messages, or on stderr (`verbose`); local workers
-            inherit the run's descriptor 2 from `ffmpeg_log` instead.
+        log: Ray: the log file each task puts FFmpeg's messages in (local workers inherit the run's
+            descriptor 2 from `ffmpeg_log` instead).
+        verbose: Ray: FFmpeg's messages on the workers' stderr, which is sent to the terminal, instead.
 
     Raises:
         ExecutorError: an unknown `kind`, or Ray cannot start.
