@@ -66,14 +66,16 @@ cribstv: setup
 	$(BIN)/kbr curate all manifests/cribstv.csv --root $(ROOT) --jobs $(JOBS) $(CURATE)
 
 # Zero-shot suite: every targets NPZ converted into $(EVAL)/targets -> predict -> score -> table over all models.
-# PROTOCOL=kbr (the published pipeline) or corrected: convert the targets with the same --protocol.
+# PROTOCOL=kbr (the published pipeline) or corrected: convert the targets with the same --protocol. FORCE=1: replace
+# the results of another checkpoint in results/$(MODEL) (refused otherwise: one folder is one model's column).
 MODEL ?= kbr
 CKPT  ?= runs/$(MODEL)/best.pt
 EVAL  ?= $(ROOT)/eval
 REF   ?= $(MODEL)
 PROTOCOL ?= kbr
 eval: setup
-	$(BIN)/kbr eval suite $(CKPT) $(EVAL)/targets --out $(EVAL)/results/$(MODEL) --protocol $(PROTOCOL)
+	$(BIN)/kbr eval suite $(CKPT) $(EVAL)/targets --out $(EVAL)/results/$(MODEL) --protocol $(PROTOCOL) \
+		$(if $(FORCE),--force)
 	$(BIN)/kbr eval table $(EVAL)/results/* --ref $(REF) --out $(EVAL)/tables --protocol $(PROTOCOL)
 
 bench: setup

@@ -297,24 +297,41 @@ def suite_cmd(
     align: Annotated[str, typer.Option("--align")] = "lsqr",
     device: Annotated[str, typer.Option("--device", help="auto (a GPU when there is one), cpu or cuda[:N]")] = "auto",
     protocol: Protocol = DEFAULT_PROTOCOL,
+    force: Annotated[bool, typer.Option("--force", help="let this model's results replace OUT's of another checkpoint "
+                                        "(deleted first) or of another --align/--protocol")] = False,
 ) -> None:
     """Predict -> score for every targets NPZ in TARGETS_DIR into OUT/<dataset>.json (tables: `kbr eval table`).
 
-    A dataset that fails is skipped with its reason; a model that cannot be loaded, or no dataset scored, is an error
-    (exit 2).
+    OUT holds one model's results: results there of another checkpoint, or a dataset's at another --align or
+    --protocol, are refused before any work unless --force; the same model's are refreshed. A dataset that fails is
+    skipped with its reason; a model that cannot be loaded, or no dataset scored, is an error (exit 2).
     """
+    from kbr.eval.align import parse_align
     from kbr.eval.predict import ModelLoadError
     from kbr.eval.protocol import check_protocol
+    from kbr.eval.runner import suite_conflicts
     from kbr.eval.score import EvalWarning
+    from kbr.train.models.weights import sha256
 
     try:
         check_protocol(protocol)
+        parse_align(align)
     except ValueError as e:
         raise _fail(str(e)) from None
 
     found = sorted(p for p in targets_dir.glob("*.npz")) if targets_dir.is_dir() else []
     if not found:
         raise _fail(f"{targets_dir}: no targets NPZs (convert some with 'kbr eval convert')")
+    if out.exists() and not out.is_dir():
+        raise _fail(f"--out {out}: not a folder; --out names the results folder")
+    if ckpt.is_file():  # (a missing model is said by predict, once)
+        other, why = suite_conflicts(out, sha256(ckpt), align, protocol, [t.stem for t in found])
+        if why and not force:
+            raise _fail(f"--out {out} {why}: nothing was written (--force replaces them, or choose another --out)")
+        for path in other:  # --force: none of another model's results stays beside this one's
+            path.unlink()
+        if other:
+            typer.echo(f"--force: deleted {len(other)} result file(s) of another checkpoint from {out}", err=True)
     skipped = []
     for t in found:
         try:

@@ -210,6 +210,60 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
     return out
 
 
+def suite_conflicts(out: Path, sha: str, align: str, protocol: str, stems: list[str]) -> tuple[list[Path], str | None]:
+    """What in `kbr eval suite`'s results folder `out` the run must not replace, or leave beside its own, unasked.
+
+    A results folder is one model's column in `kbr eval table`. Results of another checkpoint there (their
+    ``ckpt_sha256`` is another, or they name none) would be replaced for the datasets this run scores and kept for
+    the others, one column then mixing two models; a dataset's result at another alignment or protocol would be
+    replaced by this run's. Results of the same checkpoint, alignment and protocol are refreshed: a rerun.
+
+    Args:
+        out: the results folder (``<out>/<dataset>.json``, ``<out>/preds/<dataset>.npz``).
+        sha: this run's checkpoint's sha256.
+        align: this run's ``--align``.
+        protocol: this run's ``--protocol``.
+        stems: the datasets this run scores (the targets NPZs' stems).
+
+    Returns:
+        ``(other, why)``: the results and predictions of another (or an unnamed) checkpoint, which ``--force``
+        deletes, and the one-line refusal, None when nothing conflicts.
+    """
+    from kbr.eval.align import parse_align
+    from kbr.eval.takeaway import load_pred_meta
+
+    other: list[Path] = []
+    why = None
+    for path in sorted(out.glob("*.json")):
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            continue  # not a result of ours: neither replaced nor counted
+        if not isinstance(data, dict) or not isinstance(data.get("metrics"), dict):
+            continue
+        theirs = data.get("ckpt_sha256")
+        if theirs != sha:
+            other.append(path)
+            why = why or (f"holds results of another checkpoint ({path.name}: "
+                          + (f"sha256 {str(theirs)[:12]}" if theirs else "no checkpoint named")
+                          + f", this model: {sha[:12]})")
+        elif path.stem in stems and (str(data.get("align")) != str(parse_align(align))
+                                     or data.get("protocol") != protocol):
+            why = why or (f"holds {path.name} scored with --align {data.get('align')} --protocol "
+                          f"{data.get('protocol')}, which this run (--align {align} --protocol {protocol}) would "
+                          "replace")
+    for path in sorted((out / "preds").glob("*.npz")):
+        try:
+            theirs = load_pred_meta(path)["ckpt_sha256"]
+        except (OSError, ValueError, KeyError):
+            theirs = None  # not readable as predictions: which model made it is unknown
+        if theirs != sha:
+            other.append(path)
+            named = f"sha256 {theirs[:12]}" if theirs else "no checkpoint named"
+            why = why or f"holds predictions of another checkpoint (preds/{path.name}: {named}, this model: {sha[:12]})"
+    return other, why
+
+
 def run_score(preds: Path, targets: Path, out: Path | None = None, align: str = "lsqr", min_depth: float = 1e-3,
               max_depth: float | None = None, crop: str = "auto", cloud: bool | None = None,
               cloud_stride: int | None = None,

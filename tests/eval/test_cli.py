@@ -255,3 +255,48 @@ def test_eval_never_replaces_a_file_without_force(tmp_path, scene, targets, tiny
     code, out = kbr("eval", "score", tmp_path / "p.npz", tmp_path / "t.npz", "--out", mine, "--force")
     assert code == 0, out
     assert json.loads(mine.read_text())["dataset"] == "mine"
+
+
+def _another_model(tiny_model, path):
+    """The tiny model with another bias: another checkpoint (another sha256) that predicts as well."""
+    import warnings
+
+    import torch
+
+    with warnings.catch_warnings():  # (TorchScript is deprecated in recent torch, as in conftest's tiny_model)
+        warnings.simplefilter("ignore", FutureWarning)
+        m = torch.jit.load(str(tiny_model))
+        with torch.no_grad():
+            m.conv.bias.fill_(0.3)
+        torch.jit.save(m, str(path))
+    return path
+
+
+def test_suite_never_mixes_two_models_in_one_results_folder(tmp_path, tiny_model, scene, scene_dir):
+    """A results folder is one model's column in `kbr eval table`. A second model's suite into it, or the same
+    model at another alignment, would replace results (and, for a dataset it skips, leave the first model's beside
+    its own): refused before any work unless --force, which leaves only the new model's results."""
+    from kbr.train.models.weights import sha256
+
+    _, depth, K = scene
+    for name in ("a", "b"):
+        save_targets(tmp_path / "t" / f"{name}.npz", depth, K, images=scene_dir[1], cloud=False)
+    res = tmp_path / "res"
+    for _ in range(2):  # the same model twice: a refresh, not a mix
+        code, out = kbr("eval", "suite", tiny_model, tmp_path / "t", "--out", res)
+        assert code == 0, out
+    before = {p: p.read_bytes() for p in res.rglob("*") if p.is_file()}
+    other = _another_model(tiny_model, tmp_path / "other.pt")
+    code, out = kbr("eval", "suite", other, tmp_path / "t", "--out", res)
+    assert code == 2 and "Traceback" not in out, out
+    assert f"error: --out {res} holds results of another checkpoint (a.json: sha256 {sha256(tiny_model)[:12]}" in out
+    assert "nothing was written (--force replaces them, or choose another --out)" in out
+    code, out = kbr("eval", "suite", tiny_model, tmp_path / "t", "--out", res, "--align", "median")
+    assert code == 2 and f"error: --out {res} holds a.json scored with --align lsqr" in out, out
+    assert {p: p.read_bytes() for p in res.rglob("*") if p.is_file()} == before
+
+    (tmp_path / "t" / "b.npz").unlink()  # b is not scored this time: the first model's b must not stay beside
+    code, out = kbr("eval", "suite", other, tmp_path / "t", "--out", res, "--force")
+    assert code == 0, out
+    assert sorted(p.relative_to(res).as_posix() for p in res.rglob("*") if p.is_file()) == ["a.json", "preds/a.npz"]
+    assert json.loads((res / "a.json").read_text())["ckpt_sha256"] == sha256(other)
