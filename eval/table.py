@@ -123,6 +123,8 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
 
     Raises:
         FileNotFoundError: a source folder is missing.
+        ValueError: one folder holds results of more than one checkpoint (their ``ckpt_sha256``): seeds are
+            folders of their own.
     """
     records = []
     for spec in sources:
@@ -131,6 +133,7 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
             raise FileNotFoundError(f"{folder}: no such results folder")
         found: dict[str, set[str]] = {}  # dataset -> what else was there ("median", "best lsqr", ...)
         mine = []
+        made_by: dict[Path, dict[str, Path]] = {}  # folder -> ckpt_sha256 -> its first result there
         for path in sorted(folder.rglob("*.json")):
             try:
                 data = json.loads(path.read_text())
@@ -138,6 +141,8 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
                 continue
             if not isinstance(data, dict) or not isinstance(data.get("metrics"), dict):
                 continue  # not a metrics file (e.g. a config)
+            if data.get("ckpt_sha256"):
+                made_by.setdefault(path.parent, {}).setdefault(str(data["ckpt_sha256"]), path)
             dataset = canonical_dataset(data.get("dataset") or path.stem)
             if str(data.get("align")) != str(align):
                 found.setdefault(dataset, set()).add(str(data.get("align")))
@@ -149,6 +154,11 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
                 continue
             mine.append({"model": model, "dataset": dataset, "metrics": metrics, "path": str(path),
                          "protocol": data.get("protocol"), "align": str(align)})
+        for where, shas in made_by.items():  # (seeds are folders of their own below the model's: averaged)
+            if len(shas) > 1:  # one run's folder, two models (results copied together): refused, never averaged
+                raise ValueError(f"{where}: results of {len(shas)} checkpoints (" + ", ".join(
+                    f"{p.name}: sha256 {sha[:12]}" for sha, p in shas.items()) + "): one `kbr eval suite` folder "
+                    "holds one checkpoint's results; keep each model's (or seed's) in a folder of its own")
         want = published_ckpt(folder, ckpt, model)
         files: dict[tuple[str, str], list[Path]] = {}  # (dataset, align) -> files of the wanted checkpoint
         for path in sorted(folder.rglob("*.yaml")):

@@ -300,3 +300,29 @@ def test_suite_never_mixes_two_models_in_one_results_folder(tmp_path, tiny_model
     assert code == 0, out
     assert sorted(p.relative_to(res).as_posix() for p in res.rglob("*") if p.is_file()) == ["a.json", "preds/a.npz"]
     assert json.loads((res / "a.json").read_text())["ckpt_sha256"] == sha256(other)
+
+
+def test_table_refuses_a_results_folder_of_two_checkpoints(tmp_path, tiny_model, scene, scene_dir):
+    """Results copied together by hand: one table column would be two models. The table names the folder and
+    both checkpoints instead (exit 2, nothing written)."""
+    _, depth, K = scene
+    for name in ("a", "b"):
+        save_targets(tmp_path / "t" / f"{name}.npz", depth, K, images=scene_dir[1], cloud=False)
+    other = _another_model(tiny_model, tmp_path / "other.pt")
+    for model, folder in ((tiny_model, "one"), (other, "two")):
+        code, out = kbr("eval", "suite", model, tmp_path / "t", "--out", tmp_path / "res" / folder)
+        assert code == 0, out
+    code, out = kbr("eval", "table", tmp_path / "res" / "one", tmp_path / "res" / "two", "--ref", "one",
+                    "--out", tmp_path / "tab")
+    assert code == 0, out  # one model per folder: a table
+    (tmp_path / "res" / "two" / "b.json").replace(tmp_path / "res" / "one" / "b.json")
+    code, out = kbr("eval", "table", tmp_path / "res" / "one", tmp_path / "res" / "two", "--ref", "one",
+                    "--out", tmp_path / "t2")
+    assert code == 2 and "Traceback" not in out, out
+    assert f"error: {tmp_path / 'res' / 'one'}: results of 2 checkpoints (a.json: sha256 " in out, out
+    assert not (tmp_path / "t2").exists()
+    for model, seed in ((tiny_model, "s0"), (other, "s1")):  # seeds: a folder each below the model's, averaged
+        code, out = kbr("eval", "suite", model, tmp_path / "t", "--out", tmp_path / "seeds" / "m" / seed)
+        assert code == 0, out
+    code, out = kbr("eval", "table", tmp_path / "seeds" / "m", "--ref", "m", "--out", tmp_path / "t3")
+    assert code == 0 and "| m * |" in out, out
