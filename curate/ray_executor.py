@@ -96,7 +96,7 @@ class RayExecutor:
         self.largest = {k: max((n.get(k, 0.0) for n in nodes), default=0.0) for k in ("CPU", "memory", "GPU")}
         self.gpu_usable = gpu_usable  # None: ask `gpu_probe`, once, when a stage wants gpus="auto"
         self.gpu_probe = gpu_probe
-        self._remote: dict[Callable, object] = {}
+        self._remote = None  # `_logged` as a Ray remote function, made on first use
         self._limiter = None
         self.clamped: list[str] = []  # stages whose request was cut down to the largest node (warned once)
 
@@ -129,11 +129,10 @@ class RayExecutor:
         """Yield ``(task index, result)`` as tasks finish (see `Executor.map`)."""
         import ray
 
-        if _logged not in self._remote:
-            self._remote[_logged] = ray.remote(_logged)
+        if self._remote is None:
+            self._remote = ray.remote(_logged)
         opts = self.request(stage)
-        refs = {self._remote[_logged].options(**opts, name=f"{stage}:{t.video_id}").remote(fn, t, self.log,
-                                                                                        self.verbose): i
+        refs = {self._remote.options(**opts, name=f"{stage}:{t.video_id}").remote(fn, t, self.log, self.verbose): i
                 for i, t in enumerate(tasks)}
         pending = list(refs)
         while pending:
