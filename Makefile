@@ -75,7 +75,7 @@ REF   ?= $(MODEL)
 PROTOCOL ?= kbr
 eval: setup
 	$(BIN)/kbr eval suite $(CKPT) $(EVAL)/targets --out $(EVAL)/results/$(MODEL) --protocol $(PROTOCOL) \
-		$(if $(FORCE),--force)
+		$(if $(filter 1,$(FORCE)),--force)
 	$(BIN)/kbr eval table $(EVAL)/results/* --ref $(REF) --out $(EVAL)/tables --protocol $(PROTOCOL)
 
 bench: setup

@@ -298,7 +298,7 @@ def suite_cmd(
     device: Annotated[str, typer.Option("--device", help="auto (a GPU when there is one), cpu or cuda[:N]")] = "auto",
     protocol: Protocol = DEFAULT_PROTOCOL,
     force: Annotated[bool, typer.Option("--force", help="let this model's results replace OUT's of another checkpoint "
-                                        "(deleted first) or of another --align/--protocol")] = False,
+                                        "(deleted once a dataset is scored) or of another --align/--protocol")] = False,
 ) -> None:
     """Predict -> score for every targets NPZ in TARGETS_DIR into OUT/<dataset>.json (tables: `kbr eval table`).
 
@@ -324,14 +324,10 @@ def suite_cmd(
         raise _fail(f"{targets_dir}: no targets NPZs (convert some with 'kbr eval convert')")
     if out.exists() and not out.is_dir():
         raise _fail(f"--out {out}: not a folder; --out names the results folder")
-    if ckpt.is_file():  # (a missing model is said by predict, once)
-        other, why = suite_conflicts(out, sha256(ckpt), align, protocol, [t.stem for t in found])
-        if why and not force:
-            raise _fail(f"--out {out} {why}: nothing was written (--force replaces them, or choose another --out)")
-        for path in other:  # --force: none of another model's results stays beside this one's
-            path.unlink()
-        if other:
-            typer.echo(f"--force: deleted {len(other)} result file(s) of another checkpoint from {out}", err=True)
+    sha = sha256(ckpt) if ckpt.is_file() else None  # (a missing model is said by predict, once)
+    stems = [t.stem for t in found]
+    if sha is not None and (why := suite_conflicts(out, sha, align, protocol, stems)[1]) and not force:
+        raise _fail(f"--out {out} {why}: nothing was written (--force replaces them, or choose another --out)")
     skipped = []
     for t in found:
         try:
@@ -349,6 +345,12 @@ def suite_cmd(
     if len(skipped) == len(found):
         raise _fail(f"{targets_dir}: no dataset could be scored ({len(found)} of {len(found)} skipped); no metrics "
                     f"JSON written to {out}")
+    if force and sha is not None:  # another model's results go once this one's are in: none stays beside them
+        other = suite_conflicts(out, sha, align, protocol, stems)[0]
+        for path in other:
+            path.unlink()
+        if other:
+            typer.echo(f"--force: deleted {len(other)} result file(s) of another checkpoint from {out}", err=True)
     if skipped:
         typer.echo(f"warning: {len(skipped)} of {len(found)} datasets skipped ({', '.join(skipped)}): no metrics JSON "
                    "for them", err=True)

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -227,10 +228,9 @@ def suite_conflicts(out: Path, sha: str, align: str, protocol: str, stems: list[
 
     Returns:
         ``(other, why)``: the results and predictions of another (or an unnamed) checkpoint, which ``--force``
-        deletes, and the one-line refusal, None when nothing conflicts.
+        deletes once this run has scored a dataset, and the one-line refusal, None when nothing conflicts.
     """
     from kbr.eval.align import parse_align
-    from kbr.eval.takeaway import load_pred_meta
 
     other: list[Path] = []
     why = None
@@ -253,10 +253,13 @@ def suite_conflicts(out: Path, sha: str, align: str, protocol: str, stems: list[
                           f"{data.get('protocol')}, which this run (--align {align} --protocol {protocol}) would "
                           "replace")
     for path in sorted((out / "preds").glob("*.npz")):
+        if path.name.endswith(".tmp.npz"):
+            continue  # `save_preds`' temporary file, left by a killed run: not a result
         try:
-            theirs = load_pred_meta(path)["ckpt_sha256"]
-        except (OSError, ValueError, KeyError):
-            theirs = None  # not readable as predictions: which model made it is unknown
+            with np.load(path, allow_pickle=False) as z:  # (the fingerprint alone: `pred` is not decompressed)
+                theirs = str(z["ckpt_sha256"].item()) if "ckpt_sha256" in z.files else None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # cut, empty, not a zip: its model is unknown
+            theirs = None
         if theirs != sha:
             other.append(path)
             named = f"sha256 {theirs[:12]}" if theirs else "no checkpoint named"

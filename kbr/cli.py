@@ -76,9 +76,10 @@ def main() -> None:
     When the command is done, every object still tracked by the garbage collector is frozen
     (`gc.freeze`), so the interpreter's collections at exit skip them: with numpy, PyAV, pyarrow,
     pydantic and rich loaded that saves 60-90 ms of a short ``kbr curate all`` (bench/extract.py).
-    Everything else about the exit is as before: ``atexit`` handlers (logging, multiprocessing, Ray)
-    still run, threads are still joined and objects without a reference cycle are still freed. The
-    commands close their files themselves, so none is left for a collection to finish.
+    ``atexit`` handlers (logging, multiprocessing, Ray, ``weakref.finalize``) still run, threads are
+    still joined and objects outside reference cycles are still freed; what no longer runs at exit is
+    the ``__del__`` of an object in a cycle. kbr does not rely on one: the commands close their files
+    and writers themselves (context managers, ``contextlib.closing``, ``pq.write_table``).
     """
     try:
         app()

@@ -285,6 +285,13 @@ def test_suite_never_mixes_two_models_in_one_results_folder(tmp_path, tiny_model
     for _ in range(2):  # the same model twice: a refresh, not a mix
         code, out = kbr("eval", "suite", tiny_model, tmp_path / "t", "--out", res)
         assert code == 0, out
+    (res / "preds" / "a.npz.tmp.npz").write_bytes(b"PK\x03\x04cut")  # a killed predict's temporary: not a result
+    code, out = kbr("eval", "suite", tiny_model, tmp_path / "t", "--out", res)
+    assert code == 0, out
+    (res / "preds" / "z.npz").write_bytes(b"")  # which model made it is unknown: refused, never a traceback
+    code, out = kbr("eval", "suite", tiny_model, tmp_path / "t", "--out", res)
+    assert code == 2 and "Traceback" not in out, out
+    assert f"error: --out {res} holds predictions of another checkpoint (preds/z.npz: no checkpoint named" in out
     before = {p: p.read_bytes() for p in res.rglob("*") if p.is_file()}
     other = _another_model(tiny_model, tmp_path / "other.pt")
     code, out = kbr("eval", "suite", other, tmp_path / "t", "--out", res)
@@ -295,9 +302,14 @@ def test_suite_never_mixes_two_models_in_one_results_folder(tmp_path, tiny_model
     assert code == 2 and f"error: --out {res} holds a.json scored with --align lsqr" in out, out
     assert {p: p.read_bytes() for p in res.rglob("*") if p.is_file()} == before
 
+    save_targets(tmp_path / "none" / "a.npz", depth, K, cloud=False)  # no images: nothing can be scored
+    code, out = kbr("eval", "suite", other, tmp_path / "none", "--out", res, "--force")
+    assert code == 2 and "no dataset could be scored" in out, out
+    assert {p: p.read_bytes() for p in res.rglob("*") if p.is_file()} == before  # --force lost nothing then
+
     (tmp_path / "t" / "b.npz").unlink()  # b is not scored this time: the first model's b must not stay beside
     code, out = kbr("eval", "suite", other, tmp_path / "t", "--out", res, "--force")
-    assert code == 0, out
+    assert code == 0 and "--force: deleted 3 result file(s) of another checkpoint" in out, out
     assert sorted(p.relative_to(res).as_posix() for p in res.rglob("*") if p.is_file()) == ["a.json", "preds/a.npz"]
     assert json.loads((res / "a.json").read_text())["ckpt_sha256"] == sha256(other)
 
