@@ -217,6 +217,11 @@ class CurateConfig:
         """CribsTV: the contact sheets for review."""
         return self.data_dir / "report" / "contact"
 
+    @property
+    def log_path(self) -> Path:
+        """The run's log file (``report/curate.log``): what PySceneDetect and FFmpeg say (`curate.runlog`)."""
+        return self.data_dir / "report" / LOG_NAME
+
     def frame_params(self, row: ManifestRow, sha256: str, shots: tuple = ()) -> FrameParams:
         """The frame-stage parameters of one row (its own trims win over the run's)."""
         from kbr.curate.frames import FrameParams  # (here: the frame stage's pyarrow and PyAV cost `--help` ~0.5 s)
@@ -249,7 +254,7 @@ class CurateConfig:
         """The shots-stage task of one downloaded row (`rec`: its download record)."""
         params = replace(self.detect, source_sha256=rec.get("sha256", ""))
         return ShotTask(row.video_id, self.videos_dir / rec["file"], self.data_dir / "scenes" / f"{row.video_id}.json",
-                        self.contact_dir / row.video_id, params, self.data_dir / "report" / LOG_NAME, self.verbose)
+                        self.contact_dir / row.video_id, params, self.log_path, self.verbose)
 
     def to_dict(self) -> dict:
         """The resolved settings as plain JSON types, with the command line that made them."""

@@ -37,7 +37,7 @@ from kbr.curate.intrinsics.resolve import default_k
 from kbr.curate.manifest import ManifestRow
 from kbr.curate.ray_executor import RayExecutor
 from kbr.curate.report import stats, write_report
-from kbr.curate.runlog import LOG_NAME, ffmpeg_log
+from kbr.curate.runlog import ffmpeg_log
 from kbr.curate.shots.detect import detect_video
 from kbr.curate.state import plans
 from kbr.curate.status import IO_ERROR, OK, RERUN
@@ -304,11 +304,10 @@ def run(rows: list[ManifestRow], cfg: CurateConfig, stages: Iterable[str],
             console.print(f"--jobs {cfg.jobs}: {n} worker process{'es' if n > 1 else ''} ({len(rows)} videos, "
                           f"{usable_cpus()} CPUs here)", highlight=False)
         if work:
-            log = cfg.data_dir / "report" / LOG_NAME
             ex = make_executor(cfg.executor, cfg.jobs, cfg.ray, cfg.download.limits, cfg.worker_retries, gpu_probe,
-                               log=log, verbose=cfg.verbose)
+                               log=cfg.log_path, verbose=cfg.verbose)
             try:
-                with ffmpeg_log(log, cfg.verbose):  # FFmpeg's messages: the log
+                with ffmpeg_log(cfg.log_path, cfg.verbose):  # FFmpeg's messages: the log
                     for stage in work:
                         results = STAGE_FUNCTIONS[stage](rows, cfg, ex)
                         repaired += [{"video_id": r["video_id"], "reason": r["repaired"]} for r in results

@@ -30,7 +30,7 @@ from kbr.curate.download.fetch import verified
 from kbr.curate.frames import DAMAGED, DONE, FrameParams, FrameTask, extract_video, recover_swaps
 from kbr.curate.index import IndexReadError, index_problem, read_config, read_index_table
 from kbr.curate.manifest import ManifestRow
-from kbr.curate.runlog import LOG_NAME, ffmpeg_log
+from kbr.curate.runlog import ffmpeg_log
 from kbr.curate.shots.detect import DetectParams, Thresholds
 from kbr.curate.status import OK
 from kbr.curate.util import atomic_write_json, disk_error, read_json, run_lock, worker_count
@@ -115,7 +115,7 @@ def _repair(cfg: CurateConfig, vid: str) -> str | None:
         return "its source is missing or changed since the frames were made: restore it and rerun"
     task = FrameTask(vid, source, cfg.root, out_dir, FrameParams(**params), cfg.seek, cfg.min_seek_gap_s,
                      cfg.encode_threads, tuple((done.get("options") or {}).items()))
-    with ffmpeg_log(cfg.data_dir / "report" / LOG_NAME):  # FFmpeg's messages: the run's log, as under `all`
+    with ffmpeg_log(cfg.log_path):  # FFmpeg's messages: the run's log, as under `all`
         res = extract_video(task)
     return None if res["status"] == OK else f"re-extraction gave {res['status']}: {res['error']}"
 

@@ -331,7 +331,7 @@ def suite_cmd(
     skipped = []
     for t in found:
         try:
-            preds = run_predict(ckpt, t, out / "preds" / t.name, device=device)
+            preds = run_predict(ckpt, t, out / "preds" / t.name, device=device, ckpt_sha256=sha)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", EvalWarning)
                 result = run_score(preds, t, out / f"{t.stem}.json", align=align, model=out.name, protocol=protocol)

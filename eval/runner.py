@@ -105,7 +105,7 @@ def resolve_device(device: str) -> str:
 def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | None = None, viz: Path | None = None,
                 batch_size: int = 8, device: str = "auto", viz_range: tuple[float, float] | None = None,
                 depth_out: Path | None = None, depth_format: str = "png16", what: str = "depth",
-                png_scale: float = 256.0, force: bool = False) -> Path:
+                png_scale: float = 256.0, force: bool = False, ckpt_sha256: str | None = None) -> Path:
     """Library form of ``kbr eval predict``: predict scaled disparity for every input image and save it.
 
     Args:
@@ -136,6 +136,8 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
         png_scale: the 16-bit PNG's scale (256, as KITTI's).
         force: overwrite existing ``depth_out`` and ``viz`` files; without it an existing one is refused before the
             model runs.
+        ckpt_sha256: the checkpoint's sha256 when the caller has it (``kbr eval suite``: one hash per run, not
+            per dataset); None: computed here.
 
     The NPZ holds ``pred``, ``size`` (and ``shape`` when mixed) and the provenance: ``names`` (N,) str (``_inputs``),
     ``ckpt`` (the model's absolute path) and ``ckpt_sha256``.
@@ -201,7 +203,7 @@ def run_predict(ckpt: Path, input_: Path, out: Path, size: tuple[int, int] | Non
     uniform = len(set(sizes)) == 1
     save_preds(out, pred, size=np.asarray(sizes[0] if uniform else sizes, dtype=np.int32),
                names=np.asarray(image_names, dtype=str), ckpt=np.asarray(str(Path(ckpt).resolve())),
-               ckpt_sha256=np.asarray(sha256(ckpt)))
+               ckpt_sha256=np.asarray(ckpt_sha256 or sha256(ckpt)))
     if depth_out is not None:
         write_takeaway(depth_out, stems, sources, pred, what=what, fmt=depth_format, png_scale=png_scale,
                        force=force)
@@ -231,16 +233,17 @@ def suite_conflicts(out: Path, sha: str, align: str, protocol: str, stems: list[
         deletes once this run has scored a dataset, and the one-line refusal, None when nothing conflicts.
     """
     from kbr.eval.align import parse_align
+    from kbr.eval.table import read_result
 
     other: list[Path] = []
     why = None
     for path in sorted(out.glob("*.json")):
         try:
-            data = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            continue  # not a result of ours: neither replaced nor counted
-        if not isinstance(data, dict) or not isinstance(data.get("metrics"), dict):
+            data = read_result(path)
+        except OSError:
             continue
+        if data is None:
+            continue  # not a result of ours: neither replaced nor counted
         theirs = data.get("ckpt_sha256")
         if theirs != sha:
             other.append(path)

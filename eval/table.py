@@ -100,6 +100,19 @@ def _finite_published(data: dict, path: Path) -> dict:
     return {k: v for k, v in data.items() if k not in bad}
 
 
+def read_result(path: Path) -> dict | None:
+    """A metrics JSON (``kbr eval score``'s, with a ``metrics`` dict), or None for any other JSON or non-JSON file.
+
+    Raises:
+        OSError: the file cannot be read.
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return data if isinstance(data, dict) and isinstance(data.get("metrics"), dict) else None
+
+
 def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") -> list[dict]:
     """Collect the results under each source folder (recursively) that were scored with ``align``.
 
@@ -135,11 +148,8 @@ def load_results(sources: list[str], align: str = "lsqr", ckpt: str = "auto") ->
         mine = []
         made_by: dict[Path, dict[str, Path]] = {}  # folder -> ckpt_sha256 -> its first result there
         for path in sorted(folder.rglob("*.json")):
-            try:
-                data = json.loads(path.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                continue
-            if not isinstance(data, dict) or not isinstance(data.get("metrics"), dict):
+            data = read_result(path)
+            if data is None:
                 continue  # not a metrics file (e.g. a config)
             if data.get("ckpt_sha256"):
                 made_by.setdefault(path.parent, {}).setdefault(str(data["ckpt_sha256"]), path)
